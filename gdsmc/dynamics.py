@@ -1,0 +1,180 @@
+"""The three-module continuum arm: Lagrangian dynamics derived by autodiff (PAPER.md §1).
+
+The paper prints D, C and G term by term and its OCR garbles them; here they are derived
+from the energies T, P and the dissipation R with JAX, once, at trace time:
+
+    D(q) = ∂²T/∂q̇²,    C(q, q̇) q̇ = Ḋ q̇ - ∂T/∂q,    G(q) = ∂P/∂q,
+
+so the equations of motion (eq 13) read D q̈ + C q̇ + ∂R/∂q̇ + G = F_coeff(q) F.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Protocol, runtime_checkable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .params import ArmParams
+
+ROTATIONS = ("as_printed", "absolute")
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """What a controller needs of a model, and `simulate` of a plant: any mechanical system
+    D(q) q̈ + bias(q, q̇) = B(q) F with n coordinates (a `ContinuumArm`, or a user's
+    pendulum or two-link arm)."""
+
+    def mass_matrix(self, q: Float[Array, " n"]) -> Float[Array, "n n"]: ...
+
+    def bias(self, q: Float[Array, " n"], qd: Float[Array, " n"]) -> Float[Array, " n"]: ...
+
+    def input_matrix(self, q: Float[Array, " n"]) -> Float[Array, "n m"]: ...
+
+
+def forward_dynamics(plant: Plant, q, qd, Q) -> Float[Array, " n"]:
+    """q̈ solving D(q) q̈ + bias(q, q̇) = Q, for generalized forces Q, on any `Plant`."""
+    return jnp.linalg.solve(plant.mass_matrix(q), Q - plant.bias(q, qd))
+
+
+class ContinuumArm(eqx.Module):
+    """One Octarm-like section: three mass-spring-damper modules in series (PAPER.md §1).
+
+    Coordinates q = (s1, s2, s3, θ1, θ2, θ3): module lengths (m) and bend angles (rad).
+    Inputs F = (F11, F21, F12, F22, F13, F23): actuator forces (N), `F_ai` actuator a of
+    module i.
+
+    **Arguments:**
+    - `params`: an `ArmParams` (default `ArmParams()`).
+    - `rotation`: the rotational kinetic energy. `"as_printed"` (default) is eq 4 exactly
+      as the paper prints it, ½I1θ̇1² + ½I2(θ̇1² + θ̇2²) + ½I3(θ̇1² + θ̇2² + θ̇3²);
+      `"absolute"` uses the rods' absolute angles, ½I1θ̇1² + ½I2(θ̇1 + θ̇2)² +
+      ½I3(θ̇1 + θ̇2 + θ̇3)², which is what a rigid-body derivation gives.
+    """
+
+    params: ArmParams = eqx.field(default_factory=ArmParams)
+    rotation: Literal["as_printed", "absolute"] = eqx.field(static=True, default="as_printed")
+
+    def __check_init__(self):
+        if self.rotation not in ROTATIONS:
+            raise ValueError(
+                f"ContinuumArm.rotation must be one of {ROTATIONS}, got {self.rotation!r}"
+            )
+        if not isinstance(self.params, ArmParams):
+            raise ValueError(f"ContinuumArm.params must be an ArmParams, got {self.params!r}")
+
+    # --- kinematics and energies (eq 1-6) -------------------------------------------------
+
+    def positions(self, q: Float[Array, "6"]) -> Float[Array, "3 2"]:
+        """Mass positions p_i as (n1, n3) components, eq 1-3."""
+        s1, s2, s3, t1, t2, _ = q
+        x2, z2 = s2 * jnp.sin(t1), s1 + s2 * jnp.cos(t1)
+        x3, z3 = x2 + s3 * jnp.sin(t1 + t2), z2 + s3 * jnp.cos(t1 + t2)
+        return jnp.stack([jnp.stack([jnp.zeros_like(s1), s1]), jnp.stack([x2, z2]),
+                          jnp.stack([x3, z3])])  # fmt: skip
+
+    def kinetic_energy(self, q: Float[Array, "6"], qd: Float[Array, "6"]) -> Float[Array, ""]:
+        """T, eq 4, with the rotational part chosen by `rotation`."""
+        p = self.params
+        _, v = jax.jvp(self.positions, (q,), (qd,))
+        translation = 0.5 * jnp.sum(p.m * jnp.sum(v**2, axis=-1))
+        w = qd[3:]
+        if self.rotation == "as_printed":
+            spins = jnp.stack([w[0] ** 2, w[0] ** 2 + w[1] ** 2, jnp.sum(w**2)])
+        else:
+            spins = jnp.cumsum(w) ** 2
+        return translation + 0.5 * jnp.sum(p.I * spins)
+
+    def _actuator_extensions(self, x: Float[Array, "6"]) -> Float[Array, "3 2"]:
+        """Per module, x_s ± (l/2) x_θ: actuator 1 at +l/2, actuator 2 at -l/2."""
+        half = 0.5 * self.params.l * x[3:]
+        return jnp.stack([x[:3] + half, x[:3] - half], axis=-1)
+
+    def potential_energy(self, q: Float[Array, "6"]) -> Float[Array, ""]:
+        """P, eq 5: gravity along n3 (the arm hangs) plus the six springs."""
+        p = self.params
+        height = self.positions(q)[:, 1]
+        stretch = self._actuator_extensions(q) - p.s0[:, None]
+        return -p.g * jnp.sum(p.m * height) + 0.5 * jnp.sum(p.k * stretch**2)
+
+    def dissipation(self, qd: Float[Array, "6"]) -> Float[Array, ""]:
+        """Rayleigh dissipation R, eq 6."""
+        return 0.5 * jnp.sum(self.params.c * self._actuator_extensions(qd) ** 2)
+
+    def energy(self, q: Float[Array, "6"], qd: Float[Array, "6"]) -> Float[Array, ""]:
+        """Total mechanical energy T + P, exactly as PAPER.md writes them (no constants)."""
+        return self.kinetic_energy(q, qd) + self.potential_energy(q)
+
+    # --- the terms of the equations of motion (eq 13) -------------------------------------
+
+    def mass_matrix(self, q: Float[Array, "6"]) -> Float[Array, "6 6"]:
+        """D(q) = ∂²T/∂q̇² (T is quadratic in q̇, so this is exact)."""
+        return jax.hessian(lambda qd: self.kinetic_energy(q, qd))(jnp.zeros_like(q))
+
+    def coriolis_matrix(self, q: Float[Array, "6"], qd: Float[Array, "6"]) -> Float[Array, "6 6"]:
+        """C(q, q̇) in Christoffel form, C_kj = Σ_i Γ_kji q̇_i, so that Ḋ - 2C is
+        skew-symmetric (eq 44)."""
+        dD = jax.jacfwd(self.mass_matrix)(q)  # dD[k, j, i] = ∂D_kj/∂q_i
+        return 0.5 * (
+            jnp.einsum("kji,i->kj", dD, qd)
+            + jnp.einsum("kij,i->kj", dD, qd)
+            - jnp.einsum("ijk,i->kj", dD, qd)
+        )
+
+    def potential_gradient(self, q: Float[Array, "6"]) -> Float[Array, "6"]:
+        """G(q) = ∂P/∂q: gravity and springs."""
+        return jax.grad(self.potential_energy)(q)
+
+    def damping_force(self, qd: Float[Array, "6"]) -> Float[Array, "6"]:
+        """∂R/∂q̇."""
+        return jax.grad(self.dissipation)(qd)
+
+    def bias(self, q: Float[Array, "6"], qd: Float[Array, "6"]) -> Float[Array, "6"]:
+        """C(q, q̇) q̇ + ∂R/∂q̇ + ∂P/∂q: all of eq 13 but D q̈ and the input.
+
+        C q̇ is formed as Ḋ q̇ - ∂T/∂q (one JVP and one gradient), not from the
+        Christoffel matrix: same vector, a third of the work.
+        """
+        _, D_dot = jax.jvp(self.mass_matrix, (q,), (qd,))
+        dT_dq = jax.grad(self.kinetic_energy, argnums=0)(q, qd)
+        return D_dot @ qd - dT_dq + self.damping_force(qd) + self.potential_gradient(q)
+
+    def input_matrix(self, q: Float[Array, "6"]) -> Float[Array, "6 6"]:
+        """F_coeff(q), eq 7-12 and 14: generalized forces Q = F_coeff(q) F."""
+        h = 0.5 * self.params.l
+        _, s2, _, t1, t2, _ = q
+        c1, c2, c12 = jnp.cos(t1), jnp.cos(t2), jnp.cos(t1 + t2)
+        y = s2 * jnp.sin(t2)
+        one, zero = jnp.ones_like(c1), jnp.zeros_like(c1)
+        hh = h * one
+        rows = [
+            [one, one, c1, c1, c12, c12],
+            [zero, zero, one, one, c2, c2],
+            [zero, zero, zero, zero, one, one],
+            [hh, -hh, hh, -hh, h + y, -h + y],
+            [zero, zero, hh, -hh, hh, -hh],
+            [zero, zero, zero, zero, hh, -hh],
+        ]
+        return jnp.stack([jnp.stack(r) for r in rows])
+
+    def acceleration(self, q: Float[Array, "6"], qd: Float[Array, "6"], F: Float[Array, "6"]):
+        """q̈ from D q̈ + bias = F_coeff F (eq 13)."""
+        return forward_dynamics(self, q, qd, self.input_matrix(q) @ F)
+
+    def equilibrium(self, F: Float[Array, "6"] | None = None, iters: int = 20):
+        """The static equilibrium q* with G(q*) = F_coeff(q*) F (default F = 0: the arm
+        hanging under gravity), by Newton's method from (s0, 0)."""
+        p = self.params
+        F = jnp.zeros(6, p.m.dtype) if F is None else F
+
+        def residual(q):
+            return self.potential_gradient(q) - self.input_matrix(q) @ F
+
+        def newton(_, q):
+            return q - jnp.linalg.solve(jax.jacfwd(residual)(q), residual(q))
+
+        q0 = jnp.concatenate([p.s0, jnp.zeros_like(p.s0)])
+        return jax.lax.fori_loop(0, iters, newton, q0)

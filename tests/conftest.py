@@ -1,0 +1,7 @@
+"""Tests run in float64 with strict dtype promotion, as diffrax's own suite does."""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+jax.config.update("jax_numpy_rank_promotion", "raise")
