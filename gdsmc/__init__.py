@@ -1,8 +1,31 @@
-"""gdsmc: differentiable sliding-mode control of continuum robots, in JAX."""
+"""gdsmc: differentiable sliding-mode control of continuum robots, in JAX.
 
+The flow follows the paper: parameters -> arm model -> controller -> closed-loop
+simulation -> metrics and cost -> tuning -> sweeps.
+"""
+
+from . import metrics as metrics
+from .controllers import AbstractController as AbstractController
+from .controllers import ComputedTorqueController as ComputedTorqueController
+from .controllers import LinearPID as LinearPID
+from .controllers import SlidingModeController as SlidingModeController
+from .disturbances import BandLimitedWhiteNoise as BandLimitedWhiteNoise
+from .disturbances import noise_for_std as noise_for_std
 from .dynamics import ContinuumArm as ContinuumArm
 from .dynamics import Plant as Plant
 from .dynamics import forward_dynamics as forward_dynamics
 from .params import ArmParams as ArmParams
+from .references import AbstractReference as AbstractReference
+from .references import SmoothStep as SmoothStep
+from .references import Sinusoid as Sinusoid
+from .references import Step as Step
+from .references import default_step as default_step
+from .simulate import RK4 as RK4
+from .simulate import ClosedLoop as ClosedLoop
+from .simulate import FixedStep as FixedStep
+from .simulate import Trajectory as Trajectory
+from .simulate import default_solver as default_solver
+from .simulate import relative_noise as relative_noise
+from .simulate import simulate as simulate
 
 __version__ = "0.1.0"

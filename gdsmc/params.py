@@ -93,7 +93,8 @@ class ArmParams(eqx.Module):
             got = getattr(self, name).shape
             if got != shape:
                 raise ValueError(f"ArmParams.{name} must have shape {shape}, got shape {got}")
-        for name in ("m", "I", "k", "l", "s0"):
+        # l before I: the default I = m l²/12 inherits a bad l, and the message must name l.
+        for name in ("m", "l", "I", "k", "s0"):
             check_values("ArmParams", name, getattr(self, name), positive=True)
         check_values("ArmParams", "c", self.c, nonneg=True)
         check_values("ArmParams", "g", self.g)

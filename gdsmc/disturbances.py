@@ -1,0 +1,66 @@
+"""Disturbances: Simulink's band-limited white noise, added at the plant input (PAPER.md §4)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from .params import as_float_array, check_values
+
+# floor(t/Ts) must give sample k at t = k Ts even when t carries rounding error from the
+# solver's arithmetic; a relative nudge of 1e-9 of a sample is far below any step size.
+_EDGE = 1e-9
+
+
+class BandLimitedWhiteNoise(eqx.Module):
+    """Simulink's Band-Limited White Noise block, exactly: per channel, independent
+    Gaussian samples held for `sample_time`, with standard deviation
+    sqrt(power / sample_time).
+
+    Sample k (for t in [k Ts, (k+1) Ts)) is drawn from `fold_in(key, k)`, so `d(t)` needs
+    no stored table and is defined for every t ≥ 0.
+
+    **Arguments:**
+    - `power`: the block's "noise power" (PSD height), scalar or (n,).
+    - `sample_time`: Ts, seconds.
+    - `key`: a JAX PRNG key; the same key gives the same noise.
+    - `n`: the number of channels.
+    """
+
+    power: Float[Array, "*n"] = eqx.field(converter=as_float_array)
+    sample_time: float = eqx.field(static=True)
+    key: PRNGKeyArray
+    n: int = eqx.field(static=True)
+
+    def __check_init__(self):
+        check_values("BandLimitedWhiteNoise", "power", self.power, nonneg=True)
+        if not self.sample_time > 0:
+            raise ValueError(
+                f"BandLimitedWhiteNoise.sample_time must be > 0, got {self.sample_time}"
+            )
+
+    @property
+    def std(self) -> Float[Array, " n"]:
+        """Per-channel standard deviation sqrt(power / Ts)."""
+        return jnp.broadcast_to(jnp.sqrt(self.power / self.sample_time), (self.n,))
+
+    def sample_index(self, t):
+        return jnp.floor(t / self.sample_time + _EDGE).astype(jnp.int32)
+
+    def __call__(self, t) -> Float[Array, " n"]:
+        """d(t): the sample held at time t."""
+        k = jax.random.fold_in(self.key, self.sample_index(t))
+        return self.std * jax.random.normal(k, (self.n,), self.std.dtype)
+
+    def jump_ts(self, t1: float) -> np.ndarray:
+        """The sample times in (0, t1): where d(t) jumps."""
+        return self.sample_time * np.arange(1, int(np.ceil(t1 / self.sample_time - _EDGE)))
+
+
+def noise_for_std(std, sample_time: float, key: PRNGKeyArray) -> BandLimitedWhiteNoise:
+    """The `BandLimitedWhiteNoise` whose per-channel standard deviation is `std` (n,)."""
+    std = as_float_array(std)
+    return BandLimitedWhiteNoise(std**2 * sample_time, sample_time, key, std.shape[0])

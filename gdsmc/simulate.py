@@ -1,0 +1,285 @@
+"""The closed loop, integrated by diffrax: the one place gdsmc builds a solve.
+
+State y = (q, q̇, z) with z = ∫ e dt. Plant (true arm):
+
+    D(q) q̈ + bias(q, q̇) = B(q) F + d(t),     F = controller(model, q + n(t), q̇, ref(t), z)
+
+with the controller's `model` (default: the plant itself, the certain case), an optional
+input disturbance d(t) on the generalized forces and optional measurement noise n(t).
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, PRNGKeyArray
+
+from .controllers import AbstractController
+from .disturbances import BandLimitedWhiteNoise, noise_for_std
+from .dynamics import Plant, forward_dynamics
+from .params import is_traced
+from .references import AbstractReference
+
+# The default grid: 1001 uniform samples on [0, t1] (10 ms on the 10 s step test), enough
+# for the metrics and the cost, cheap to save.
+DEFAULT_SAVE_POINTS = 1001
+# A run whose |q| or |q̇| exceeds this is stopped and failed: far above any physical state
+# of the arm (metres, radians, m/s), reached within a few time constants by a real
+# exponential divergence.
+DEFAULT_DIVERGENCE = 1e3
+DEFAULT_MAX_STEPS = 100_000
+
+
+class RK4(diffrax.AbstractERK):
+    """The classical 4th-order Runge-Kutta method (Simulink's ode4), fixed step only."""
+
+    tableau: ClassVar[diffrax.ButcherTableau] = diffrax.ButcherTableau(
+        c=np.array([0.5, 0.5, 1.0]),
+        b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
+        b_error=np.zeros(4),
+        a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
+    )
+    interpolation_cls: ClassVar = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+
+    def order(self, terms):
+        return 4
+
+
+class FixedStep(eqx.Module):
+    """Fixed-step classical RK4 with step `dt` (seconds), like Simulink's ode4: what the
+    discontinuous "sign" law needs, since adaptive steps cannot resolve chattering."""
+
+    dt: float = eqx.field(static=True)
+
+    def __check_init__(self):
+        if not self.dt > 0:
+            raise ValueError(f"FixedStep.dt must be > 0, got {self.dt}")
+
+
+class Trajectory(eqx.Module):
+    """A closed-loop run on the saved grid `ts` (T,).
+
+    `q`, `qd`, `z` (T, n) the state; `F` (T, m) actuator inputs, `u` (T, n) generalized
+    forces, `S` (T, n) sliding surface, `e` (T, n) = q - q_d: the law evaluated at the
+    saved states. `ok`: the solve succeeded and every saved value is finite; `result` the
+    diffrax result; `stats` the solver's step counts.
+    """
+
+    ts: Float[Array, " T"]
+    q: Float[Array, "T n"]
+    qd: Float[Array, "T n"]
+    z: Float[Array, "T n"]
+    F: Float[Array, "T m"]
+    u: Float[Array, "T n"]
+    S: Float[Array, "T n"]
+    e: Float[Array, "T n"]
+    ok: Bool[Array, ""]
+    result: diffrax.RESULTS
+    stats: dict
+
+
+class ClosedLoop(eqx.Module):
+    """The closed-loop vector field and the control law along it."""
+
+    plant: Plant
+    controller: AbstractController
+    reference: AbstractReference
+    model: Plant
+    disturbance: eqx.Module | None = None
+    measurement: eqx.Module | None = None
+
+    def law(self, t, y):
+        """(F, u, S, e) at time t and state y, as the controller sees it."""
+        q, qd, z = y
+        q_meas = q if self.measurement is None else q + self.measurement(t)
+        q_d, qd_d, qdd_d = self.reference(t)
+        c, m = self.controller, self.model
+        u = c.generalized_force(m, q_meas, qd, q_d, qd_d, qdd_d, z)
+        F = jnp.linalg.solve(m.input_matrix(q_meas), u)
+        return F, u, c.sliding_surface(q_meas, qd, q_d, qd_d, z), q_meas - q_d
+
+    def __call__(self, t, y, args):
+        q, qd, _ = y
+        F, _, _, e = self.law(t, y)
+        Q = self.plant.input_matrix(q) @ F
+        if self.disturbance is not None:
+            Q = Q + self.disturbance(t)
+        return qd, forward_dynamics(self.plant, q, qd, Q), e
+
+
+def _diverged(divergence):
+    def cond_fn(t, y, args, **kwargs):
+        q, qd, _ = y
+        return jnp.maximum(jnp.max(jnp.abs(q)), jnp.max(jnp.abs(qd))) > divergence
+
+    return cond_fn
+
+
+@eqx.filter_jit
+def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint):
+    jumps = sorted(set(loop.reference.jump_ts()))
+    if isinstance(loop.disturbance, BandLimitedWhiteNoise):
+        jumps = sorted(set(jumps) | set(loop.disturbance.jump_ts(t1).tolist()))
+    if isinstance(loop.measurement, BandLimitedWhiteNoise):
+        jumps = sorted(set(jumps) | set(loop.measurement.jump_ts(t1).tolist()))
+    if isinstance(solver, FixedStep):
+        ode_solver, dt0 = RK4(), solver.dt
+        controller = diffrax.ConstantStepSize()
+        max_steps = int(np.ceil(t1 / solver.dt)) + 1
+    else:
+        ode_solver, dt0 = solver, None
+        controller = diffrax.PIDController(rtol=rtol, atol=atol)
+        if jumps:
+            jump_ts = jnp.asarray(jumps, dtype=ts.dtype)
+            controller = diffrax.ClipStepSizeController(controller, jump_ts=jump_ts)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(loop), ode_solver, 0.0, t1, dt0, y0,
+        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=controller, adjoint=adjoint,
+        event=diffrax.Event(_diverged(divergence)), max_steps=max_steps, throw=False,
+    )  # fmt: skip
+    q, qd, z = sol.ys
+    F, u, S, e = jax.vmap(loop.law)(sol.ts, sol.ys)
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in (q, qd, z, F)]))
+    ok = (sol.result == diffrax.RESULTS.successful) & finite
+    stats = {k: sol.stats[k] for k in ("num_steps", "num_accepted_steps", "num_rejected_steps")}
+    return Trajectory(sol.ts, q, qd, z, F, u, S, e, ok, sol.result, stats)
+
+
+def default_solver():
+    """The solver `simulate` uses when given none (see the module docs for why)."""
+    return diffrax.Kvaerno5()
+
+
+def simulate(
+    plant: Plant,
+    controller: AbstractController,
+    reference: AbstractReference,
+    t1: float,
+    *,
+    model: Plant | None = None,
+    disturbance: eqx.Module | None = None,
+    measurement: eqx.Module | None = None,
+    q0: Float[Array, " n"] | None = None,
+    ts: Float[Array, " T"] | None = None,
+    solver: diffrax.AbstractSolver | FixedStep | None = None,
+    rtol: float = 1e-6,
+    atol: float = 1e-8,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    divergence: float = DEFAULT_DIVERGENCE,
+    adjoint: diffrax.AbstractAdjoint | None = None,
+    throw: bool = True,
+) -> Trajectory:
+    """Integrate the closed loop from rest at `q0` over [0, t1].
+
+    **Arguments:**
+    - `plant`: the true system (a `Plant`: `ContinuumArm` or your own).
+    - `controller`: an `AbstractController` (e.g. `SlidingModeController`).
+    - `reference`: an `AbstractReference`, called as `reference(t)`.
+    - `t1`: the final time, seconds (> 0).
+    - `model`: the controller's model of the plant; default `plant` (the certain case).
+      Pass the nominal arm with a perturbed `plant` for the paper's "partly uncertain" arm.
+    - `disturbance`: d(t), added to the generalized forces at the plant input, e.g.
+      `BandLimitedWhiteNoise` or `relative_noise(...)`.
+    - `measurement`: n(t), added to the q the controller sees.
+    - `q0`: the initial configuration (at rest, z = 0); default `reference.q0`.
+    - `ts`: the save grid in [0, t1]; default 1001 uniform points (for `FixedStep`, every
+      step).
+    - `solver`: a diffrax solver (adaptive, with a PID step-size controller at `rtol`,
+      `atol`, and steps clipped to land on the disturbance's and reference's jump times)
+      or `FixedStep(dt)`. Default `default_solver()`.
+    - `max_steps`: the adaptive solver's step budget.
+    - `divergence`: the run is stopped, and fails, when |q| or |q̇| exceeds this.
+    - `adjoint`: how to differentiate the solve; default diffrax's
+      `RecursiveCheckpointAdjoint` (reverse mode); `diffrax.ForwardMode()` for `jax.jacfwd`.
+    - `throw`: if True (default) a failed solve raises `RuntimeError` saying what failed
+      and when; if False it comes back with `ok == False`.
+
+    **Returns:** a `Trajectory`.
+    """
+    if not is_traced(t1) and not float(t1) > 0:
+        raise ValueError(f"simulate: t1 must be > 0, got {t1}")
+    t1 = float(t1)
+    solver = default_solver() if solver is None else solver
+    if ts is None:
+        num = (int(round(t1 / solver.dt)) + 1 if isinstance(solver, FixedStep)
+               else DEFAULT_SAVE_POINTS)  # fmt: skip
+        ts = np.linspace(0.0, t1, num)
+    if not is_traced(ts):
+        ts_np = np.asarray(ts)
+        if ts_np.ndim != 1 or ts_np.size == 0 or ts_np.min() < 0 or ts_np.max() > t1:
+            raise ValueError(f"simulate: ts must be a 1-D grid inside [0, t1={t1}], got "
+                             f"{ts_np.size} points in [{ts_np.min()}, {ts_np.max()}]")  # fmt: skip
+        if np.any(np.diff(ts_np) < 0):
+            raise ValueError("simulate: ts must be non-decreasing")
+    q0 = reference.q0 if q0 is None else jnp.asarray(q0)
+    dtype = q0.dtype
+    ts = jnp.asarray(ts, dtype=dtype)
+    y0 = (q0, jnp.zeros_like(q0), jnp.zeros_like(q0))
+    loop = ClosedLoop(plant, controller, reference, plant if model is None else model,
+                      disturbance, measurement)  # fmt: skip
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    traj = _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
+    if throw:
+        traj = _raise_if_failed(traj, max_steps, divergence)
+    return traj
+
+
+def _raise_if_failed(traj: Trajectory, max_steps, divergence) -> Trajectory:
+    if is_traced(traj.ok):
+        return eqx.error_if(traj, ~traj.ok, "simulate: the closed-loop solve failed "
+                            "(max_steps, divergence or non-finite state); use throw=False "
+                            "to inspect it")  # fmt: skip
+    if bool(traj.ok):
+        return traj
+    finite = np.all(np.isfinite(np.asarray(traj.q)), axis=1) & np.all(
+        np.isfinite(np.asarray(traj.qd)), axis=1
+    )
+    ts = np.asarray(traj.ts)
+    last = ts[finite][-1] if finite.any() else ts[0]
+    nxt = ts[min(int(finite.sum()), ts.size - 1)]
+    when = f"between t={last:.6g} s and t={nxt:.6g} s"
+    if traj.result == diffrax.RESULTS.max_steps_reached:
+        why = f"hit max_steps={max_steps} {when}"
+    elif traj.result == diffrax.RESULTS.event_occurred:
+        why = f"diverged: |q| or |q̇| exceeded {divergence:g} {when}"
+    elif traj.result != diffrax.RESULTS.successful:
+        why = f"{diffrax.RESULTS[traj.result]} ({when})"
+    else:
+        why = f"the state or the control went non-finite (NaN/inf) {when}"
+    raise RuntimeError(f"simulate: the closed-loop solve failed: {why}. "
+                       "Pass throw=False to get the trajectory with ok=False.")  # fmt: skip
+
+
+def relative_noise(
+    plant: Plant,
+    controller: AbstractController,
+    reference: AbstractReference,
+    t1: float,
+    level: float = 0.4,
+    sample_time: float = 0.005,
+    key: PRNGKeyArray | None = None,
+    **simulate_kwargs,
+) -> BandLimitedWhiteNoise:
+    """The paper's disturbance, "40% relative to the input signal amplitude", made precise.
+
+    gdsmc's reading: per channel i, band-limited white noise (Simulink's block, held for
+    `sample_time`) with standard deviation `level` × RMS over [0, t1] of u_i, the
+    generalized force the controller applies in the undisturbed closed loop. It is added
+    to the generalized forces at the plant input.
+
+    **Arguments:** the closed loop as for `simulate` (extra keywords go to it), `level`
+    (0.4 in the paper), `sample_time` (Ts, seconds), `key` (default `jax.random.key(0)`).
+
+    **Returns:** a `BandLimitedWhiteNoise` with power = (level × RMS(u_i))² × Ts.
+    """
+    if not is_traced(level) and not float(level) >= 0:
+        raise ValueError(f"relative_noise: level must be >= 0, got {level}")
+    key = jax.random.key(0) if key is None else key
+    traj = simulate(plant, controller, reference, t1, **simulate_kwargs)
+    rms = jnp.sqrt(jnp.mean(traj.u**2, axis=0))
+    return noise_for_std(level * rms, sample_time, key)
