@@ -9,6 +9,7 @@ from .controllers import AbstractController as AbstractController
 from .controllers import ComputedTorqueController as ComputedTorqueController
 from .controllers import LinearPID as LinearPID
 from .controllers import SlidingModeController as SlidingModeController
+from .cost import TrackingCost as TrackingCost
 from .disturbances import BandLimitedWhiteNoise as BandLimitedWhiteNoise
 from .disturbances import noise_for_std as noise_for_std
 from .dynamics import ContinuumArm as ContinuumArm
@@ -16,8 +17,8 @@ from .dynamics import Plant as Plant
 from .dynamics import forward_dynamics as forward_dynamics
 from .params import ArmParams as ArmParams
 from .references import AbstractReference as AbstractReference
-from .references import SmoothStep as SmoothStep
 from .references import Sinusoid as Sinusoid
+from .references import SmoothStep as SmoothStep
 from .references import Step as Step
 from .references import default_step as default_step
 from .simulate import RK4 as RK4
@@ -27,5 +28,7 @@ from .simulate import Trajectory as Trajectory
 from .simulate import default_solver as default_solver
 from .simulate import relative_noise as relative_noise
 from .simulate import simulate as simulate
+from .tune import TuneResult as TuneResult
+from .tune import tune as tune
 
 __version__ = "0.1.0"

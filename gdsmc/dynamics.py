@@ -73,8 +73,9 @@ class ContinuumArm(eqx.Module):
         s1, s2, s3, t1, t2, _ = q
         x2, z2 = s2 * jnp.sin(t1), s1 + s2 * jnp.cos(t1)
         x3, z3 = x2 + s3 * jnp.sin(t1 + t2), z2 + s3 * jnp.cos(t1 + t2)
-        return jnp.stack([jnp.stack([jnp.zeros_like(s1), s1]), jnp.stack([x2, z2]),
-                          jnp.stack([x3, z3])])  # fmt: skip
+        return jnp.stack(
+            [jnp.stack([jnp.zeros_like(s1), s1]), jnp.stack([x2, z2]), jnp.stack([x3, z3])]
+        )
 
     def kinetic_energy(self, q: Float[Array, "6"], qd: Float[Array, "6"]) -> Float[Array, ""]:
         """T, eq 4, with the rotational part chosen by `rotation`."""

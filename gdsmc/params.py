@@ -78,8 +78,16 @@ class ArmParams(eqx.Module):
     s0: Float[Array, "3"]
     g: Float[Array, ""]
 
-    def __init__(self, m=_DEFAULT_M, I=None, k=_DEFAULT_K, c=_DEFAULT_C, l=_DEFAULT_L,
-                 s0=_DEFAULT_S0, g=_DEFAULT_G):  # fmt: skip
+    def __init__(
+        self,
+        m=_DEFAULT_M,
+        I=None,
+        k=_DEFAULT_K,
+        c=_DEFAULT_C,
+        l=_DEFAULT_L,
+        s0=_DEFAULT_S0,
+        g=_DEFAULT_G,
+    ):
         self.m = as_float_array(m)
         self.l = as_float_array(l)
         self.I = as_float_array(self.m * self.l**2 / 12 if I is None else I)
@@ -115,6 +123,11 @@ class ArmParams(eqx.Module):
             return x * jax.random.uniform(k, x.shape, x.dtype, 1 - rel, 1 + rel)
 
         return ArmParams(
-            m=scale(km, self.m), I=scale(ki, self.I), k=scale(kk, self.k),
-            c=scale(kc, self.c), l=self.l, s0=self.s0, g=self.g,
-        )  # fmt: skip
+            m=scale(km, self.m),
+            I=scale(ki, self.I),
+            k=scale(kk, self.k),
+            c=scale(kc, self.c),
+            l=self.l,
+            s0=self.s0,
+            g=self.g,
+        )

@@ -112,14 +112,14 @@ class Sinusoid(AbstractReference):
         w = 2 * jnp.pi * self.frequency
         arg = w * t + self.phase
         a = self.amplitude
-        return (self.center + a * jnp.sin(arg), a * w * jnp.cos(arg),
-                -a * w**2 * jnp.sin(arg))  # fmt: skip
+        return (self.center + a * jnp.sin(arg), a * w * jnp.cos(arg), -a * w**2 * jnp.sin(arg))
 
 
 def _check_pair(owner, a, b):
     if a.ndim != 1 or a.shape != b.shape:
-        raise ValueError(f"{owner}: start and target must be 1-D of equal shape, got "
-                         f"{a.shape} and {b.shape}")  # fmt: skip
+        raise ValueError(
+            f"{owner}: start and target must be 1-D of equal shape, got {a.shape} and {b.shape}"
+        )
     check_values(owner, "q0", a)
     check_values(owner, "qf", b)
 

@@ -138,10 +138,19 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
             jump_ts = jnp.asarray(jumps, dtype=ts.dtype)
             controller = diffrax.ClipStepSizeController(controller, jump_ts=jump_ts)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(loop), ode_solver, 0.0, t1, dt0, y0,
-        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=controller, adjoint=adjoint,
-        event=diffrax.Event(_diverged(divergence)), max_steps=max_steps, throw=False,
-    )  # fmt: skip
+        diffrax.ODETerm(loop),
+        ode_solver,
+        0.0,
+        t1,
+        dt0,
+        y0,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=controller,
+        adjoint=adjoint,
+        event=diffrax.Event(_diverged(divergence)),
+        max_steps=max_steps,
+        throw=False,
+    )
     q, qd, z = sol.ys
     F, u, S, e = jax.vmap(loop.law)(sol.ts, sol.ys)
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in (q, qd, z, F)]))
@@ -152,7 +161,7 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
 
 def default_solver():
     """The solver `simulate` uses when given none (see the module docs for why)."""
-    return diffrax.Kvaerno5()
+    return diffrax.Kvaerno3()
 
 
 def simulate(
@@ -206,22 +215,26 @@ def simulate(
     t1 = float(t1)
     solver = default_solver() if solver is None else solver
     if ts is None:
-        num = (int(round(t1 / solver.dt)) + 1 if isinstance(solver, FixedStep)
-               else DEFAULT_SAVE_POINTS)  # fmt: skip
+        num = (
+            int(round(t1 / solver.dt)) + 1 if isinstance(solver, FixedStep) else DEFAULT_SAVE_POINTS
+        )
         ts = np.linspace(0.0, t1, num)
     if not is_traced(ts):
         ts_np = np.asarray(ts)
         if ts_np.ndim != 1 or ts_np.size == 0 or ts_np.min() < 0 or ts_np.max() > t1:
-            raise ValueError(f"simulate: ts must be a 1-D grid inside [0, t1={t1}], got "
-                             f"{ts_np.size} points in [{ts_np.min()}, {ts_np.max()}]")  # fmt: skip
+            raise ValueError(
+                f"simulate: ts must be a 1-D grid inside [0, t1={t1}], got "
+                f"{ts_np.size} points in [{ts_np.min()}, {ts_np.max()}]"
+            )
         if np.any(np.diff(ts_np) < 0):
             raise ValueError("simulate: ts must be non-decreasing")
     q0 = reference.q0 if q0 is None else jnp.asarray(q0)
     dtype = q0.dtype
     ts = jnp.asarray(ts, dtype=dtype)
     y0 = (q0, jnp.zeros_like(q0), jnp.zeros_like(q0))
-    loop = ClosedLoop(plant, controller, reference, plant if model is None else model,
-                      disturbance, measurement)  # fmt: skip
+    loop = ClosedLoop(
+        plant, controller, reference, plant if model is None else model, disturbance, measurement
+    )
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     traj = _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
     if throw:
@@ -231,9 +244,13 @@ def simulate(
 
 def _raise_if_failed(traj: Trajectory, max_steps, divergence) -> Trajectory:
     if is_traced(traj.ok):
-        return eqx.error_if(traj, ~traj.ok, "simulate: the closed-loop solve failed "
-                            "(max_steps, divergence or non-finite state); use throw=False "
-                            "to inspect it")  # fmt: skip
+        return eqx.error_if(
+            traj,
+            ~traj.ok,
+            "simulate: the closed-loop solve failed "
+            "(max_steps, divergence or non-finite state); use throw=False "
+            "to inspect it",
+        )
     if bool(traj.ok):
         return traj
     finite = np.all(np.isfinite(np.asarray(traj.q)), axis=1) & np.all(
@@ -251,8 +268,10 @@ def _raise_if_failed(traj: Trajectory, max_steps, divergence) -> Trajectory:
         why = f"{diffrax.RESULTS[traj.result]} ({when})"
     else:
         why = f"the state or the control went non-finite (NaN/inf) {when}"
-    raise RuntimeError(f"simulate: the closed-loop solve failed: {why}. "
-                       "Pass throw=False to get the trajectory with ok=False.")  # fmt: skip
+    raise RuntimeError(
+        f"simulate: the closed-loop solve failed: {why}. "
+        "Pass throw=False to get the trajectory with ok=False."
+    )
 
 
 def relative_noise(
