@@ -47,12 +47,15 @@ class TrackingCost(eqx.Module):
     def terms(self, traj: Trajectory, reference: AbstractReference) -> dict[str, Array]:
         """The three terms, unweighted."""
         ts = traj.ts
-        e = traj.e / self.error_scale(reference, ts[-1])
-        F_rate = jnp.diff(traj.F, axis=0) / jnp.diff(ts)[:, None]
+        e = traj.e / self.error_scale(reference, ts[-1])[None, :]
+        dt = jnp.diff(ts)
+        F_rate = jnp.diff(traj.F, axis=0) / dt[:, None]
+        # Ḟ is constant on each grid interval: its time average weighs intervals by length.
+        chatter = jnp.sum(jnp.sum(F_rate**2, axis=1) * dt) / (ts[-1] - ts[0])
         return {
             "error": time_average(ts, jnp.sum(e**2, axis=1)),
             "effort": time_average(ts, jnp.sum(traj.F**2, axis=1)),
-            "chatter": jnp.mean(jnp.sum(F_rate**2, axis=1)),
+            "chatter": chatter,
         }
 
     def __call__(self, traj: Trajectory, reference: AbstractReference) -> Float[Array, ""]:

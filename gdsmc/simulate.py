@@ -32,7 +32,8 @@ DEFAULT_SAVE_POINTS = 1001
 # of the arm (metres, radians, m/s), reached within a few time constants by a real
 # exponential divergence.
 DEFAULT_DIVERGENCE = 1e3
-DEFAULT_MAX_STEPS = 100_000
+# Enough for a 10 s run with 40% noise (~100 steps per 5 ms noise sample) with room.
+DEFAULT_MAX_STEPS = 500_000
 
 
 class RK4(diffrax.AbstractERK):
@@ -159,9 +160,17 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
     return Trajectory(sol.ts, q, qd, z, F, u, S, e, ok, sol.result, stats)
 
 
-def default_solver():
-    """The solver `simulate` uses when given none (see the module docs for why)."""
-    return diffrax.Kvaerno3()
+def default_solver(noisy: bool = False) -> diffrax.AbstractSolver:
+    """The solver `simulate` uses when given none, as measured on the default step test.
+
+    Without noise the closed loop is stiff and smooth (eigenvalues to -2000/s and beyond):
+    the L-stable implicit `Kvaerno3` takes ~500 steps over 10 s where `Tsit5` takes ~7000
+    (and `Kvaerno5` rejects half its steps), and is the fastest. With a band-limited noise
+    disturbance every sample time restarts a fast transient that the tolerances must
+    resolve, so accuracy, not stability, sets the step; there the explicit `Tsit5`, with a
+    cheaper step and fewer of them, is the fastest. `benchmarks/` measures both.
+    """
+    return diffrax.Tsit5() if noisy else diffrax.Kvaerno3()
 
 
 def simulate(
@@ -200,7 +209,8 @@ def simulate(
       step).
     - `solver`: a diffrax solver (adaptive, with a PID step-size controller at `rtol`,
       `atol`, and steps clipped to land on the disturbance's and reference's jump times)
-      or `FixedStep(dt)`. Default `default_solver()`.
+      or `FixedStep(dt)`. Default `default_solver(noisy)`: `Kvaerno3`, or `Tsit5` when a disturbance or
+      measurement noise is present.
     - `max_steps`: the adaptive solver's step budget.
     - `divergence`: the run is stopped, and fails, when |q| or |q̇| exceeds this.
     - `adjoint`: how to differentiate the solve; default diffrax's
@@ -213,7 +223,8 @@ def simulate(
     if not is_traced(t1) and not float(t1) > 0:
         raise ValueError(f"simulate: t1 must be > 0, got {t1}")
     t1 = float(t1)
-    solver = default_solver() if solver is None else solver
+    if solver is None:
+        solver = default_solver(noisy=disturbance is not None or measurement is not None)
     if ts is None:
         num = (
             int(round(t1 / solver.dt)) + 1 if isinstance(solver, FixedStep) else DEFAULT_SAVE_POINTS

@@ -1,0 +1,109 @@
+"""The paper's figures 3-8 and the tuning convergence plot, from a reproduce_paper run."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+JOINTS = ("s1 [m]", "s2 [m]", "s3 [m]", "θ1 [rad]", "θ2 [rad]", "θ3 [rad]")
+ERRORS = ("e s1 [m]", "e s2 [m]", "e s3 [m]", "e θ1 [rad]", "e θ2 [rad]", "e θ3 [rad]")
+FORCES = ("F11 [N]", "F21 [N]", "F12 [N]", "F22 [N]", "F13 [N]", "F23 [N]")
+STYLE = {"smc": dict(color="tab:orange", label="trial-and-error SMC"),
+         "gdsmc": dict(color="tab:blue", label="GD-SMC")}  # fmt: skip
+
+
+def _grid(title):
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6), sharex=True, constrained_layout=True)
+    fig.suptitle(title)
+    for ax in axes[1]:
+        ax.set_xlabel("time [s]")
+    return fig, axes.ravel()
+
+
+def _save(fig, path):
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _reference(ax, ts, ref, j):
+    q_d = np.array([np.asarray(ref(t)[0])[j] for t in (ts[0], ts[-1])])
+    ax.axhline(q_d[-1], color="k", ls="--", lw=0.8, label="reference")
+
+
+def iterate_figures(out, path):
+    """Figures 3 and 4: joint trajectories and errors at tuning iterates."""
+    ref = out["ref"]
+    cmap = plt.get_cmap("viridis")
+    snaps = out["snapshots"]
+    for name, fields, title, labels in (
+        ("fig3_gd_trajectories.png", "q", "Fig. 3: trajectories during gradient descent", JOINTS),
+        ("fig4_gd_errors.png", "e", "Fig. 4: tracking errors during gradient descent", ERRORS),
+    ):
+        fig, axes = _grid(title)
+        for k, (it, tr) in enumerate(snaps):
+            ts, y = np.asarray(tr.ts), np.asarray(getattr(tr, fields))
+            color = cmap(k / max(len(snaps) - 1, 1))
+            for j, ax in enumerate(axes):
+                ax.plot(ts, y[:, j], color=color, lw=1.2, label=f"iteration {it}")
+        for j, ax in enumerate(axes):
+            if fields == "q":
+                _reference(ax, ts, ref, j)
+            else:
+                ax.axhline(0, color="k", lw=0.6)
+            ax.set_ylabel(labels[j])
+        axes[0].legend(fontsize=8)
+        _save(fig, path(name))
+
+
+def comparison_figures(out, path):
+    """Figures 5-8: both controllers, without and with disturbance."""
+    ref = out["ref"]
+    for name, cond, field, title, labels in (
+        ("fig5_tracking.png", "nominal", "q", "Fig. 5: step tracking, no disturbance", JOINTS),
+        ("fig6_tracking_disturbed.png", "disturbed", "q",
+         "Fig. 6: step tracking, 40% band-limited noise", JOINTS),
+        ("fig7_forces.png", "nominal", "F", "Fig. 7: actuator forces, no disturbance", FORCES),
+        ("fig8_forces_disturbed.png", "disturbed", "F",
+         "Fig. 8: actuator forces, 40% band-limited noise", FORCES),
+    ):  # fmt: skip
+        fig, axes = _grid(title)
+        for ctrl in ("smc", "gdsmc"):
+            tr = out["trajs"][ctrl][cond]
+            ts, y = np.asarray(tr.ts), np.asarray(getattr(tr, field))
+            for j, ax in enumerate(axes):
+                ax.plot(ts, y[:, j], lw=1.0, alpha=0.85, **STYLE[ctrl])
+        for j, ax in enumerate(axes):
+            if field == "q":
+                _reference(ax, ts, ref, j)
+            ax.set_ylabel(labels[j])
+        axes[0].legend(fontsize=8)
+        _save(fig, path(name))
+
+
+def convergence_figure(out, path):
+    """Cost, λ and K against iteration."""
+    h = out["tune"].history
+    it = np.arange(len(h["cost"]))
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
+    fig.suptitle("Gradient descent on λ and K (exact gradient)")
+    axes[0].plot(it, h["cost"], "k.-")
+    axes[0].set_ylabel("cost J")
+    for ax, field, unit in ((axes[1], "lam", "λ [1/s]"), (axes[2], "K", "K [N, N m]")):
+        vals = np.asarray(h[field])
+        for j in range(vals.shape[1]):
+            ax.plot(it, vals[:, j], label=JOINTS[j].split()[0])
+        ax.set_ylabel(unit)
+        ax.set_yscale("log")
+    axes[2].legend(fontsize=8, ncol=2)
+    for ax in axes:
+        ax.set_xlabel("iteration")
+    _save(fig, path("convergence.png"))
+
+
+def paper_figures(out, path):
+    iterate_figures(out, path)
+    comparison_figures(out, path)
+    convergence_figure(out, path)

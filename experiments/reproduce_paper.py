@@ -1,0 +1,305 @@
+"""Reproduce Piltan & Tayebi Haghighi (2012): trial-and-error SMC vs gradient-descent SMC.
+
+The paper's protocol (../shared/PAPER.md §4) on gdsmc's default arm and step test:
+
+1. trial-and-error SMC with hand-picked λ, K, φ (`ControllerConfig` says how);
+2. GD-SMC: `gdsmc.tune` from those gains on the certain arm, no disturbance;
+3. both evaluated, untouched, `nominal`, `disturbed` (40% band-limited noise) and
+   `uncertain` (perturbed arm, nominal model);
+4. a run directory with config.json, metrics.json, results.md and figures 3-8.
+
+    python experiments/reproduce_paper.py [--quick] [--out DIR] [--tuning.steps 200] ...
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+
+import common
+from common import (
+    ArmConfig,
+    ControllerConfig,
+    NoiseConfig,
+    OutputConfig,
+    ReferenceConfig,
+    SolverConfig,
+    TuningConfig,
+    UncertaintyConfig,
+    check,
+    finite_positive,
+)
+
+CONDITIONS = ("nominal", "disturbed", "uncertain")
+CONTROLLERS = ("smc", "gdsmc")
+METRIC_KEYS = ("rms_error", "overshoot_pct", "settling_time", "control_rms", "chattering",
+               "iae", "control_peak")  # fmt: skip
+
+# The paper's reported numbers (PAPER.md §4). Its "percent increase" arithmetic on them is
+# wrong and is not reproduced.
+PAPER = {
+    "overshoot_pct": {"disturbed": {"smc": 1.2, "gdsmc": 0.5}},
+    "rms_error": {"nominal": {"smc": 1e-7, "gdsmc": 1.2e-6},
+                  "disturbed": {"smc": 0.22e-4, "gdsmc": 11e-4}},
+}  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Reproduce the paper's GD-SMC vs SMC experiments (figures 3-8, results table)."""
+
+    arm: ArmConfig = ArmConfig()
+    reference: ReferenceConfig = ReferenceConfig()
+    controller: ControllerConfig = ControllerConfig()
+    noise: NoiseConfig = NoiseConfig()
+    uncertainty: UncertaintyConfig = UncertaintyConfig()
+    tuning: TuningConfig = TuningConfig()
+    solver: SolverConfig = SolverConfig()
+    output: OutputConfig = OutputConfig()
+    quick: bool = False
+    """the same protocol, smaller: 3 s horizon, 15 tuning steps"""
+    snapshots: int = 4
+    """tuning iterates drawn in figures 3-4"""
+
+
+def resolve(cfg: Config) -> Config:
+    """Apply --quick, then refuse bad values (naming the field) before anything compiles."""
+    if cfg.quick:
+        cfg = dataclasses.replace(
+            cfg,
+            reference=dataclasses.replace(cfg.reference, t1=min(cfg.reference.t1, 3.0)),
+            tuning=dataclasses.replace(cfg.tuning, steps=min(cfg.tuning.steps, 15)),
+        )
+    a, c = cfg.arm, cfg.controller
+    for name in ("m", "k", "s0", "l"):
+        finite_positive(f"arm.{name}", getattr(a, name))
+    if a.I is not None:
+        finite_positive("arm.I", a.I)
+    check(all(x >= 0 for row in a.c for x in row), "arm.c", a.c, "must be >= 0")
+    finite_positive("controller.lam", c.lam)
+    finite_positive("controller.K", c.K)
+    finite_positive("controller.phi", c.phi)
+    finite_positive("reference.t1", cfg.reference.t1)
+    check(cfg.noise.level >= 0, "noise.level", cfg.noise.level, "must be >= 0")
+    finite_positive("noise.sample_time", cfg.noise.sample_time)
+    check(0 <= cfg.uncertainty.rel < 1, "uncertainty.rel", cfg.uncertainty.rel, "must be in [0, 1)")
+    check(cfg.tuning.steps >= 0, "tuning.steps", cfg.tuning.steps, "must be >= 0")
+    finite_positive("tuning.learning_rate", cfg.tuning.learning_rate)
+    finite_positive("solver.rtol", cfg.solver.rtol)
+    finite_positive("solver.atol", cfg.solver.atol)
+    check(cfg.snapshots >= 2, "snapshots", cfg.snapshots, "must be >= 2")
+    return cfg
+
+
+def run(cfg: Config) -> dict:
+    """Run the protocol; returns everything the artifacts are made of."""
+    import diffrax
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import optax
+
+    import gdsmc
+
+    timings = {}
+    t = time.perf_counter()
+    a = cfg.arm
+    arm = gdsmc.ContinuumArm(gdsmc.ArmParams(m=a.m, I=a.I, k=a.k, c=a.c, l=a.l, s0=a.s0, g=a.g),
+                             rotation=a.rotation)  # fmt: skip
+    ref = gdsmc.default_step(arm, cfg.reference.amplitude)
+    t1 = cfg.reference.t1
+    c = cfg.controller
+    smc = gdsmc.SlidingModeController(jnp.asarray(c.lam), jnp.asarray(c.K), c.phi,
+                                      surface=c.surface, switching=c.switching)  # fmt: skip
+    solver = None if cfg.solver.name == "default" else getattr(diffrax, cfg.solver.name)()
+    sim = {"solver": solver, "rtol": cfg.solver.rtol, "atol": cfg.solver.atol}  # fmt: skip
+    cost = gdsmc.TrackingCost()
+    tc = cfg.tuning
+    opt = getattr(optax, tc.optimizer)(tc.learning_rate)
+    timings["setup"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    print(f"tuning λ, K by gradient descent ({tc.steps} steps, {tc.gradient} gradient)...")
+    result = gdsmc.tune(arm, smc, ref, t1, cost=cost, optimizer=opt, steps=tc.steps,
+                        gradient=tc.gradient, **sim)  # fmt: skip
+    gd = result.best
+    timings["tuning (incl. compilation)"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    noise = gdsmc.relative_noise(arm, smc, ref, t1, level=cfg.noise.level,
+                                 sample_time=cfg.noise.sample_time,
+                                 key=jax.random.key(cfg.noise.seed), **sim)  # fmt: skip
+    perturbed = gdsmc.ContinuumArm(
+        arm.params.perturbed(jax.random.key(cfg.uncertainty.seed), cfg.uncertainty.rel),
+        rotation=a.rotation,
+    )
+    setups = {"nominal": (arm, None, None), "disturbed": (arm, None, noise),
+              "uncertain": (perturbed, arm, None)}  # fmt: skip
+    trajs, results = {}, {}
+    for name, ctrl in (("smc", smc), ("gdsmc", gd)):
+        trajs[name], results[name] = {}, {}
+        for cond, (plant, model, dist) in setups.items():
+            tr = gdsmc.simulate(plant, ctrl, ref, t1, model=model, disturbance=dist,
+                                throw=False, **sim)  # fmt: skip
+            trajs[name][cond] = tr
+            m = gdsmc.metrics.summary(tr, ref)
+            row = {k: float(m[k]) for k in METRIC_KEYS}
+            row["rms_error_joint"] = np.asarray(m["rms_error_joint"])
+            row["cost"] = float(cost(tr, ref))
+            row["ok"] = bool(tr.ok)
+            row["solver_steps"] = int(tr.stats["num_steps"])
+            if not row["ok"]:
+                row.update({k: float("nan") for k in (*METRIC_KEYS, "cost")})
+            results[name][cond] = row
+    hist = result.history
+    picks = np.unique(np.linspace(0, len(hist["cost"]) - 1, cfg.snapshots).round().astype(int))
+    snapshots = []
+    for i in picks:
+        ctrl = eqx_set(smc, lam=hist["lam"][i], K=hist["K"][i])
+        snapshots.append((int(i), gdsmc.simulate(arm, ctrl, ref, t1, throw=False, **sim)))
+    timings["evaluation"] = time.perf_counter() - t
+    return {"arm": arm, "ref": ref, "smc": smc, "gd": gd, "tune": result, "noise": noise,
+            "trajs": trajs, "results": results, "snapshots": snapshots, "timings": timings}  # fmt: skip
+
+
+def eqx_set(ctrl, **fields):
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    names = list(fields)
+    return eqx.tree_at(lambda c: [getattr(c, n) for n in names], ctrl,
+                       [jnp.asarray(fields[n]) for n in names])  # fmt: skip
+
+
+def gains(ctrl) -> dict:
+    import numpy as np
+
+    return {"lam": np.asarray(ctrl.lam), "K": np.asarray(ctrl.K), "phi": np.asarray(ctrl.phi),
+            "surface": ctrl.surface, "switching": ctrl.switching}  # fmt: skip
+
+
+def results_markdown(out: dict) -> str:
+    """One table, ours beside the paper's, and what agrees and what cannot."""
+    r = out["results"]
+
+    def fmt(x, kind):
+        if x is None or x != x:
+            return "failed"
+        return f"{x:.3g} %" if kind == "overshoot_pct" else f"{x:.3g}"
+
+    lines = ["# Reproduction of Piltan & Tayebi Haghighi (2012), figures 3-8", "",
+             "| metric | condition | SMC (gdsmc) | GD-SMC (gdsmc) | SMC (paper) | GD-SMC (paper) |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for key, label in (("rms_error", "RMS error [m, rad]"), ("overshoot_pct", "overshoot"),
+                       ("settling_time", "settling time [s]"), ("control_rms", "RMS force [N]"),
+                       ("chattering", "chattering [N/s]"), ("cost", "cost J")):  # fmt: skip
+        for cond in CONDITIONS:
+            paper = PAPER.get(key, {}).get(cond, {})
+            p_smc = fmt(paper["smc"], key) if "smc" in paper else "—"
+            p_gd = fmt(paper["gdsmc"], key) if "gdsmc" in paper else "—"
+            lines.append(f"| {label} | {cond} | {fmt(r['smc'][cond][key], key)} | "
+                         f"{fmt(r['gdsmc'][cond][key], key)} | {p_smc} | {p_gd} |")  # fmt: skip
+    tr = out["tune"]
+    j0, j1 = tr.initial_cost, tr.best_cost
+    lines += ["", "## What agrees and what cannot", ""]
+    lines.append(
+        f"- Gradient descent with the exact gradient lowered the nominal cost from {j0:.4g} "
+        f"to {j1:.4g} ({100 * (1 - j1 / j0):.1f}% lower) in {len(tr.history['cost']) - 1} "
+        "iterations; the paper reports the same direction (GD-SMC tracks better) without a "
+        "cost or iteration count."
+    )
+    smc_d, gd_d = r["smc"]["disturbed"], r["gdsmc"]["disturbed"]
+    lines.append(
+        f"- Under 40% disturbance the overshoot is {fmt(smc_d['overshoot_pct'], 'overshoot_pct')}"
+        f" (SMC) and {fmt(gd_d['overshoot_pct'], 'overshoot_pct')} (GD-SMC); the paper "
+        "reports 1.2% and 0.5%. Overshoot here is python-control's sample-based definition, "
+        "maximised over the six joints."
+    )
+    lines.append(
+        "- The absolute RMS errors cannot be compared: the paper gives no arm parameters, "
+        "step targets, gains, noise power or horizon, and its RMS numbers are internally "
+        "inconsistent (GD-SMC's is reported 12× worse than SMC's without disturbance, "
+        "contradicting its own figures, and its percent-increase arithmetic on them is "
+        "wrong). gdsmc's arm and step test are its own documented choices."
+    )
+    smc_u, gd_u = r["smc"]["uncertain"], r["gdsmc"]["uncertain"]
+    verdict = []
+    for name, row in (("SMC", smc_u), ("GD-SMC", gd_u)):
+        verdict.append(f"{name} {'stays stable' if row['ok'] else 'FAILS'}"
+                       + (f" (RMS error {row['rms_error']:.3g})" if row["ok"] else ""))  # fmt: skip
+    lines.append(
+        "- On the partly uncertain arm (plant m, I, k, c perturbed, controller on the nominal "
+        f"model): {'; '.join(verdict)}. Tuning on the certain arm alone carries no robustness "
+        "guarantee: the boundary-layer stiffness Kλ/φ must stay above the model error."
+    )
+    lines.append("")
+    return "\n".join(lines)
+
+
+def summary_table(out: dict) -> str:
+    r = out["results"]
+    head = f"{'':>10} {'condition':>10} {'RMS err':>10} {'overshoot%':>10} {'settle s':>9} " \
+           f"{'F rms N':>9} {'cost':>10}"  # fmt: skip
+    rows = [head, "-" * len(head)]
+    for name in CONTROLLERS:
+        for cond in CONDITIONS:
+            x = r[name][cond]
+            if not x["ok"]:
+                rows.append(f"{name:>10} {cond:>10}   FAILED (solve did not complete)")
+                continue
+            rows.append(f"{name:>10} {cond:>10} {x['rms_error']:10.3g} {x['overshoot_pct']:10.3g} "
+                        f"{x['settling_time']:9.3g} {x['control_rms']:9.3g} {x['cost']:10.4g}")  # fmt: skip
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    t_start = time.perf_counter()
+    cfg = common.load_config(Config, sys.argv[1:] if argv is None else argv)
+    cfg = resolve(cfg)
+    out_dir = common.resolve_out(cfg.output, "reproduce")
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    if cfg.output.cache:
+        common.enable_compilation_cache()
+    import figures
+
+    run_dir = common.RunDir(out_dir)
+    try:
+        out = run(cfg)
+        t = time.perf_counter()
+        figures.paper_figures(out, run_dir.path)
+        out["timings"]["figures"] = time.perf_counter() - t
+        tune = out["tune"]
+        metrics = {
+            "controllers": {"smc": gains(out["smc"]), "gdsmc": gains(out["gd"])},
+            "results": out["results"],
+            "paper": PAPER,
+            "tuning": {"history": tune.history, "message": tune.message,
+                       "initial_cost": tune.initial_cost, "best_cost": tune.best_cost},  # fmt: skip
+        }
+        run_dir.write_json("config.json", {"config": cfg, "versions": common.versions()})
+        run_dir.write_json("metrics.json", metrics)
+        run_dir.path("results.md").write_text(results_markdown(out))
+        run_dir.commit()
+    except BaseException:
+        run_dir.abort()
+        raise
+    out["timings"]["total"] = time.perf_counter() - t_start
+    print()
+    print(summary_table(out))
+    print(f"\ntuning: {tune.message}; cost {tune.initial_cost:.4g} -> {tune.best_cost:.4g}")
+    print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in out["timings"].items()))
+    print(f"wrote {out_dir}/ (config.json, metrics.json, results.md, figures)")
+    out["out_dir"] = out_dir
+    out["metrics"] = metrics
+    return out
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (ValueError, FileExistsError) as err:
+        raise SystemExit(f"error: {err}") from None

@@ -1,0 +1,665 @@
+"""Closed-loop tests of `gdsmc.simulate` (PAPER.md §2 and §4) against truth: the sliding
+surface and Lyapunov function along the run, analytic steady states, an independent scipy
+integration of a hand-written numpy closed loop, finite differences, and statistics of the
+band-limited noise; never recorded outputs of the code.
+
+Compilation dominates the cost (one XLA compile per static configuration: controller class
+and its `surface`/`switching`, solver, t1, tolerances, max_steps, disturbance present or not,
+length of `ts`). The runs are therefore grouped on a few configurations, each used by
+several tests through module-scoped fixtures; gains, plants, initial states, keys and the
+values of `ts` are array data and recompile nothing:
+
+- `_default`: PD-SMC tanh, the default solver, t1 = 2 s, 201 saved points;
+- `_pid`: PID-SMC tanh, Tsit5 (explicit: cheap to compile, and at rtol 1e-6 its step is
+  set by stability, about 1.5 ms, not by accuracy), t1 = 2 s, 201 points;
+- `_tight`: PD-SMC tanh, Tsit5 at rtol 1e-10 / atol 1e-12, t1 = 1 s, 201 points (a
+  3rd-order implicit default solver would need 1e5+ steps at that tolerance; at 1e-10 the
+  step needed for accuracy is below Tsit5's stability limit, so the explicit method is both
+  cheap and right);
+- `FixedStep(1e-3)` RK4 with "sign" and with "tanh", t1 = 0.5 s;
+- the default solver with band-limited noise, t1 = 0.1 s, and its jit+vmap batch;
+- Tsit5 with max_steps = 50 (the failure test);
+- the reverse-mode gradient of the `_tight` run.
+"""
+
+import math
+import time
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import gdsmc
+from gdsmc.metrics import SUMMARY_KEYS, summary
+
+# --- the step test and the working gains ------------------------------------------------------
+
+ARM = gdsmc.ContinuumArm()
+REF = gdsmc.default_step(ARM)
+Q0 = np.asarray(REF.q0)
+QF = np.asarray(REF.qf)
+AMP = QF - Q0  # 2 cm on each s, 0.2 rad on each θ
+LAM, PHI = 5.0, 0.2
+K = np.array([20.0, 20.0, 20.0, 0.5, 0.2, 0.1])
+# The "partly uncertain" arm: m, I, k, c each off by up to ±20%.
+PLANT = gdsmc.ContinuumArm(ARM.params.perturbed(jax.random.key(1), 0.2))
+
+T1 = 2.0
+TS = np.linspace(0.0, T1, 201)
+# Same length as TS (so the same compilation), dense over the transient where the surface
+# is outside the boundary layer, and ending at t1.
+TS_DENSE = np.concatenate([np.linspace(0.0, 0.4, 200), [T1]])
+T1_TIGHT = 1.0
+TS_TIGHT = np.linspace(0.0, T1_TIGHT, 201)
+TIGHT = dict(rtol=1e-10, atol=1e-12, solver=diffrax.Tsit5())
+DT_FIXED, T1_FIXED = 1e-3, 0.5
+T1_NOISE, TS_NOISE, SAMPLE_TIME = 0.1, np.linspace(0.0, 0.1, 21), 0.01
+
+
+def smc(lam=LAM, K=K, phi=PHI, **kwargs):
+    """The working SMC. Python floats for lam/phi and a float64 (6,) K, always, so every
+    controller has the same abstract signature (shape, dtype, weak type): no recompiles."""
+    return gdsmc.SlidingModeController(
+        lam=float(lam), K=jnp.asarray(K, jnp.float64), phi=float(phi), **kwargs
+    )
+
+
+def run_default(plant, ctrl, ts=TS, **kwargs):
+    return gdsmc.simulate(plant, ctrl, REF, T1, ts=ts, **kwargs)
+
+
+def run_pid(plant, ctrl, ts=TS, **kwargs):
+    return gdsmc.simulate(plant, ctrl, REF, T1, ts=ts, solver=diffrax.Tsit5(), **kwargs)
+
+
+def run_tight(plant, ctrl, **kwargs):
+    return gdsmc.simulate(plant, ctrl, REF, T1_TIGHT, ts=TS_TIGHT, **TIGHT, **kwargs)
+
+
+def run_fixed(ctrl, **kwargs):
+    return gdsmc.simulate(ARM, ctrl, REF, T1_FIXED, solver=gdsmc.FixedStep(DT_FIXED), **kwargs)
+
+
+def run_noise(noise, **kwargs):
+    return gdsmc.simulate(ARM, smc(), REF, T1_NOISE, ts=TS_NOISE, disturbance=noise, **kwargs)
+
+
+def _np(x):
+    return np.asarray(x)
+
+
+_mass_matrices = eqx.filter_jit(lambda arm, qs: jax.vmap(arm.mass_matrix)(qs))
+_mass_matrix_rates = eqx.filter_jit(
+    lambda arm, qs, qds: jax.vmap(lambda q, qd: jax.jvp(arm.mass_matrix, (q,), (qd,))[1])(qs, qds)
+)
+_potential_gradient = eqx.filter_jit(lambda arm, q: arm.potential_gradient(q))
+
+
+# --- module-level runs --------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def pd_run():
+    return run_default(ARM, smc())
+
+
+@pytest.fixture(scope="module")
+def pd_dense():
+    return run_default(ARM, smc(), ts=TS_DENSE)
+
+
+# PID-SMC's error obeys ė + λe + (λ/2)² ∫e = S: once S ≈ 0 a double pole at -λ/2, so
+# |e| ~ (1 + λt/2) e^{-λt/2}. With λ = 5 that is 4% at 2 s (too slow for a 2 s horizon);
+# λ = 15 gives 2e-4. The surface, switching gain and boundary layer are the working ones.
+LAM_PID = 15.0
+
+
+@pytest.fixture(scope="module")
+def pid_dense():
+    return run_pid(ARM, smc(lam=LAM_PID, surface="pid"), ts=TS_DENSE)
+
+
+@pytest.fixture(scope="module")
+def noise():
+    """The paper's disturbance made precise by `relative_noise`: 40% of the RMS generalized
+    force of the undisturbed 2 s run, held for 10 ms."""
+    return gdsmc.relative_noise(
+        ARM, smc(), REF, T1, level=0.4, sample_time=SAMPLE_TIME, key=jax.random.key(7), ts=TS
+    )
+
+
+@pytest.fixture(scope="module")
+def noisy_run(noise):
+    start = time.perf_counter()
+    traj = run_noise(noise)
+    print(f"\nnoisy run (compile + solve): {time.perf_counter() - start:.1f} s")
+    return traj
+
+
+# --- 1. the certain arm: convergence and Lyapunov decrease --------------------------------------
+
+
+@pytest.mark.parametrize("surface", ["pd", "pid"])
+def test_certain_arm_drives_error_to_zero(surface, request):
+    traj = request.getfixturevalue("pd_dense" if surface == "pd" else "pid_dense")
+    assert bool(traj.ok)
+    e = _np(traj.e)
+    np.testing.assert_allclose(e[0], -AMP, rtol=1e-12)  # starts a full step away
+    final = np.abs(e[-1]) / np.abs(AMP)
+    print(f"\n{surface}: final |e|/amplitude = {final}")
+    assert np.all(final < 1e-3), final
+
+
+def _lyapunov(arm, traj):
+    """V = ½ SᵀD(q)S on the saved grid, and the closed-loop prediction of its rate on a
+    perfect model, V̇ = Sᵀ D Ṡ + ½ Sᵀ Ḋ S with D Ṡ = -K tanh(S/φ)."""
+    S, q, qd = _np(traj.S), traj.q, traj.qd
+    D = _np(_mass_matrices(arm, q))
+    D_dot = _np(_mass_matrix_rates(arm, q, qd))
+    V = 0.5 * np.einsum("ti,tij,tj->t", S, D, S)
+    dissipation = np.sum(K * S * np.tanh(S / PHI), axis=1)
+    coupling = 0.5 * np.einsum("ti,tij,tj->t", S, D_dot, S)
+    return V, -dissipation + coupling, dissipation, coupling
+
+
+@pytest.mark.parametrize("surface", ["pd", "pid"])
+def test_lyapunov_decreases_outside_boundary_layer(surface, request):
+    """V = ½SᵀDS decreases from sample to sample wherever some |S_i| > φ.
+
+    On a perfect model the law gives D Ṡ = -K tanh(S/φ) exactly, so
+    V̇ = -Σ K_i S_i tanh(S_i/φ) + ½ SᵀḊS. The first term is ≤ 0; the second is not
+    sign-definite: the law (PAPER.md eq 37-40 as written) cancels C(q, q̇)q̇, not C S, so the
+    skew-symmetry argument of eq 41-50 does not remove it. The decrease therefore holds when
+    the switching term dominates the coupling term, which this test also checks along the
+    run (and the finite-difference V̇ is checked against the formula, so the explanation is
+    the right one).
+    """
+    traj = request.getfixturevalue("pd_dense" if surface == "pd" else "pid_dense")
+    V, V_dot, dissipation, coupling = _lyapunov(ARM, traj)
+    ts = _np(traj.ts)
+    dense = ts <= 0.4  # the uniform part of TS_DENSE
+    outside = np.any(np.abs(_np(traj.S)) > PHI, axis=1)
+    k = np.flatnonzero(outside[:-1] & dense[1:])
+    assert k.size >= 20, k.size  # the check is not vacuous
+    assert np.all(V[k + 1] < V[k]), k[V[k + 1] >= V[k]]
+    # The formula explains the decrease: V[k+2] - V[k] against Simpson's rule on V̇.
+    j = np.flatnonzero(dense[2:])
+    h = ts[1] - ts[0]
+    simpson = h / 3 * (V_dot[j] + 4 * V_dot[j + 1] + V_dot[j + 2])
+    np.testing.assert_allclose(V[j + 2] - V[j], simpson, rtol=0, atol=1e-3 * V[0])
+    j = np.flatnonzero(dense[1:])
+    ratio = coupling[outside] / dissipation[outside]
+    print(
+        f"\n{surface}: {k.size} samples outside the layer; ½SᵀḊS / ΣK S tanh(S/φ) in "
+        f"[{ratio.min():.3g}, {ratio.max():.3g}] there; V rises at "
+        f"{np.sum(np.diff(V)[j] >= 0)} of {j.size} dense samples (in or out of the layer)"
+    )
+    assert np.all(ratio < 1)
+
+
+# --- 2. the partly uncertain arm -----------------------------------------------------------------
+
+
+def test_perturbed_arm_settles_at_boundary_layer_steady_state():
+    """Plant = arm with m, I, k, c off by up to ±20%, model = nominal arm, working gains.
+
+    With a model error the tanh boundary layer cannot reach S = 0: at rest (q̇ = q̈ = 0)
+    the law's equivalent part cancels the model's springs and gravity, not the plant's, so
+    the loop settles where K_i tanh(S_i/φ) = G_model,i(q) - G_plant,i(q), i.e. at
+    e_i = (φ/λ) atanh(ΔG_i/K_i), inside the boundary-layer band |e_i| < φ/λ (4 cm, 0.04 rad).
+
+    Documented band: the error settles (|q̇| < 1e-3 at 2 s, e moving < 1% of the step over the
+    last 0.5 s) at that analytic steady state (to 1% of the step), with every |e_i| < φ/λ.
+    For this plant that is up to ~40% of the 2 cm step on s1 (|ΔG_1| ≈ 3.7 N of K_1 = 20 N):
+    PD-SMC with these gains does not track to 5% under a ±20% model error; PID-SMC does
+    (next test).
+    """
+    traj = run_default(PLANT, smc(), model=ARM)
+    assert bool(traj.ok)
+    e, S, q, qd = _np(traj.e), _np(traj.S), traj.q[-1], _np(traj.qd[-1])
+    assert np.abs(qd).max() < 1e-3
+    last = TS >= T1 - 0.5
+    assert np.all(np.ptp(e[last], axis=0) < 0.01 * np.abs(AMP))
+    dG = _np(_potential_gradient(ARM, q)) - _np(_potential_gradient(PLANT, q))
+    assert np.all(np.abs(dG) < K)  # the switching gain bounds the model error
+    balance = K * np.tanh(S[-1] / PHI)
+    print(f"\nK tanh(S/φ) = {balance}\nΔG          = {dG}")
+    np.testing.assert_allclose(balance / K, dG / K, rtol=0, atol=1e-3)
+    e_ss = PHI / LAM * np.arctanh(dG / K)
+    np.testing.assert_allclose(e[-1], e_ss, rtol=0, atol=0.01 * np.abs(AMP))
+    assert np.all(np.abs(e[-1]) < PHI / LAM)
+    print(f"\nperturbed arm, PD-SMC: final |e|/amplitude = {np.abs(e[-1]) / np.abs(AMP)}")
+
+
+def test_perturbed_arm_pid_removes_steady_state_error():
+    """With the PID surface a constant model error is absorbed by ∫e: at rest S settles to
+    the same constant as above, which now requires e → 0 (ż = e, S = λe + (λ/2)² z)."""
+    traj = run_pid(PLANT, smc(lam=LAM_PID, surface="pid"), model=ARM)
+    assert bool(traj.ok)
+    final = np.abs(_np(traj.e[-1])) / np.abs(AMP)
+    print(f"\nperturbed arm, PID-SMC: final |e|/amplitude = {final}")
+    assert np.all(final < 0.01), final
+    S, q = _np(traj.S[-1]), traj.q[-1]
+    dG = _np(_potential_gradient(ARM, q)) - _np(_potential_gradient(PLANT, q))
+    np.testing.assert_allclose(np.tanh(S / PHI), dG / K, rtol=0, atol=0.02)
+
+
+def test_perturbed_arm_tiny_gain_diverges():
+    """K → 0.01 K on the perturbed arm: the run diverges (ok == False, "diverged").
+
+    Why: with K ≈ 0 the equivalent control cancels the model's springs, so at rest the plant
+    is left with the stiffness ∂(G_plant - G_model)/∂q, which has a negative eigenvalue when
+    some spring of the plant is softer than nominal: an exponential instability."""
+    stiffness = _np(jax.jacfwd(PLANT.potential_gradient)(REF.qf)) - _np(
+        jax.jacfwd(ARM.potential_gradient)(REF.qf)
+    )
+    assert np.linalg.eigvals(stiffness).real.min() < 0
+    tiny = smc(K=0.01 * K)
+    traj = run_default(PLANT, tiny, model=ARM, throw=False)
+    assert not bool(traj.ok)
+    assert traj.result == diffrax.RESULTS.event_occurred
+    with pytest.raises(RuntimeError, match=r"diverged: \|q\| or \|q̇\| exceeded 1000"):
+        run_default(PLANT, tiny, model=ARM)
+
+
+# --- 3. independent integration --------------------------------------------------------------
+#
+# The arm written out by hand from PAPER.md §1 (as in tests/test_dynamics.py), with the
+# velocity-product terms: for point masses, d/dt ∂T/∂q̇ - ∂T/∂q = D q̈ + Σ m_i J_iᵀ (J̇_i q̇),
+# the rotational part of T having a constant matrix.
+
+
+def hand_jacobians(q):
+    s1, s2, s3, t1, t2, _ = q
+    c1, sn1, c12, sn12 = math.cos(t1), math.sin(t1), math.cos(t1 + t2), math.sin(t1 + t2)
+    J1 = np.array([[0, 0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0]], dtype=float)
+    J2 = np.array([[0, sn1, 0, s2 * c1, 0, 0], [1, c1, 0, -s2 * sn1, 0, 0]])
+    J3 = np.array(
+        [
+            [0, sn1, sn12, s2 * c1 + s3 * c12, s3 * c12, 0],
+            [1, c1, c12, -s2 * sn1 - s3 * sn12, -s3 * sn12, 0],
+        ]
+    )
+    return J1, J2, J3
+
+
+def hand_velocity_products(q, qd):
+    """J̇_i q̇: the parts of each mass's acceleration quadratic in the velocities."""
+    _, s2, s3, t1, t2, _ = q
+    _, v2, v3, w1, w2, _ = qd
+    a, w = t1 + t2, w1 + w2
+
+    def bend(s, v, angle, rate):  # d²/dt² of s (sin, cos)(angle), velocity products only
+        return np.array(
+            [
+                2 * v * rate * math.cos(angle) - s * rate**2 * math.sin(angle),
+                -2 * v * rate * math.sin(angle) - s * rate**2 * math.cos(angle),
+            ]
+        )
+
+    a2 = bend(s2, v2, t1, w1)
+    return np.zeros(2), a2, a2 + bend(s3, v3, a, w)
+
+
+class HandArm:
+    """D(q), bias(q, q̇) and F_coeff(q) of PAPER.md §1 in numpy, rotation "as printed"."""
+
+    def __init__(self, params):
+        self.m, self.I = np.asarray(params.m), np.asarray(params.I)
+        self.k, self.c = np.asarray(params.k), np.asarray(params.c)
+        self.l, self.s0, self.g = float(params.l), np.asarray(params.s0), float(params.g)
+
+    def mass_matrix(self, q):
+        D = sum(mi * J.T @ J for mi, J in zip(self.m, hand_jacobians(q), strict=True))
+        I = self.I
+        D[3:, 3:] += np.diag([I[0] + I[1] + I[2], I[1] + I[2], I[2]])
+        return D
+
+    def _ext(self, x):
+        return x[:3] + 0.5 * self.l * x[3:], x[:3] - 0.5 * self.l * x[3:]
+
+    def bias(self, q, qd):
+        m, k, c, l, g = self.m, self.k, self.c, self.l, self.g
+        coriolis = sum(
+            mi * J.T @ a
+            for mi, J, a in zip(m, hand_jacobians(q), hand_velocity_products(q, qd), strict=True)
+        )
+        e1, e2 = self._ext(qd)
+        damping = np.concatenate([c[:, 0] * e1 + c[:, 1] * e2, 0.5 * l * (c[:, 0] * e1 - c[:, 1] * e2)])
+        x1, x2 = self._ext(q)
+        x1, x2 = x1 - self.s0, x2 - self.s0
+        sp, st = k[:, 0] * x1 + k[:, 1] * x2, 0.5 * l * (k[:, 0] * x1 - k[:, 1] * x2)
+        s2, s3, t1, t2 = q[1], q[2], q[3], q[4]
+        sn1, sn12 = math.sin(t1), math.sin(t1 + t2)
+        gravity_springs = np.array(
+            [
+                -g * m.sum() + sp[0],
+                -g * (m[1] + m[2]) * math.cos(t1) + sp[1],
+                -g * m[2] * math.cos(t1 + t2) + sp[2],
+                g * ((m[1] + m[2]) * s2 * sn1 + m[2] * s3 * sn12) + st[0],
+                g * m[2] * s3 * sn12 + st[1],
+                st[2],
+            ]
+        )
+        return coriolis + damping + gravity_springs
+
+    def input_matrix(self, q):
+        h = 0.5 * self.l
+        _, s2, _, t1, t2, _ = q
+        c1, c2, c12, y = math.cos(t1), math.cos(t2), math.cos(t1 + t2), s2 * math.sin(t2)
+        return np.array(
+            [
+                [1, 1, c1, c1, c12, c12],
+                [0, 0, 1, 1, c2, c2],
+                [0, 0, 0, 0, 1, 1],
+                [h, -h, h, -h, h + y, -h + y],
+                [0, 0, h, -h, h, -h],
+                [0, 0, 0, 0, h, -h],
+            ]
+        )
+
+
+def hand_closed_loop(plant, model, lam, K, phi, qf):
+    """PD-SMC tanh (PAPER.md §2) on a step to qf, y = (q, q̇, ∫e)."""
+
+    def rhs(t, y):
+        q, qd = y[:6], y[6:12]
+        e = q - qf
+        S = qd + lam * e
+        u = model.mass_matrix(q) @ (-lam * qd) + model.bias(q, qd) - K * np.tanh(S / phi)
+        F = np.linalg.solve(model.input_matrix(q), u)
+        qdd = np.linalg.solve(plant.mass_matrix(q), plant.input_matrix(q) @ F - plant.bias(q, qd))
+        return np.concatenate([qd, qdd, e])
+
+    return rhs
+
+
+@pytest.fixture(scope="module")
+def tight_perturbed():
+    return run_tight(PLANT, smc(), model=ARM)
+
+
+def test_matches_independent_scipy_integration(tight_perturbed):
+    """Perturbed plant, nominal model (so neither D nor the bias cancels): gdsmc at rtol
+    1e-10 vs scipy's LSODA on the hand-written numpy loop at rtol 1e-10, atol 1e-12."""
+    traj = tight_perturbed
+    assert bool(traj.ok)
+    rhs = hand_closed_loop(HandArm(PLANT.params), HandArm(ARM.params), LAM, K, PHI, QF)
+    y0 = np.concatenate([Q0, np.zeros(12)])
+    start = time.perf_counter()
+    sol = solve_ivp(rhs, (0.0, T1_TIGHT), y0, method="LSODA", t_eval=TS_TIGHT, rtol=1e-10, atol=1e-12)
+    print(f"\nscipy LSODA: {time.perf_counter() - start:.1f} s, {sol.nfev} evaluations")
+    assert sol.success
+    ys = sol.y.T
+    for name, got, want in [("q", traj.q, ys[:, :6]), ("qd", traj.qd, ys[:, 6:12]), ("z", traj.z, ys[:, 12:])]:
+        err = np.abs(_np(got) - want).max()
+        print(f"  max |{name}_gdsmc - {name}_scipy| = {err:.2e}")
+        np.testing.assert_allclose(_np(got), want, rtol=0, atol=1e-6, err_msg=name)
+    assert np.abs(ys[:, 6:12]).max() > 0.1  # the arm really moves
+
+
+# --- 4. chattering of the sign law ---------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def fixed_runs():
+    return {sw: run_fixed(smc(switching=sw)) for sw in ("sign", "tanh")}
+
+
+def test_sign_switching_chatters_tanh_does_not(fixed_runs):
+    """Fixed-step RK4 at 1 ms (Simulink's ode4): with sgn(S) the force switches between
+    ±K every step once on the surface; with tanh(S/φ) it is the smooth solution."""
+    sign, tanh = fixed_runs["sign"], fixed_runs["tanh"]
+    assert bool(sign.ok) and bool(tanh.ok)
+    m_sign, m_tanh = summary(sign, REF), summary(tanh, REF)
+    ratio = float(m_sign["chattering"] / m_tanh["chattering"])
+    print(
+        f"\nchattering index: sign {float(m_sign['chattering']):.4g}, tanh "
+        f"{float(m_tanh['chattering']):.4g}, ratio {ratio:.3g}"
+    )
+    assert ratio > 10
+    # Sign changes of S per coordinate: chattering flips S nearly every step.
+    flips = lambda S: np.sum(np.diff(np.sign(_np(S)), axis=0) != 0, axis=0)  # noqa: E731
+    print(f"  sign changes of S: sign {flips(sign.S)}, tanh {flips(tanh.S)}")
+    assert np.all(flips(sign.S) > 10 * np.maximum(flips(tanh.S), 1))
+    # tanh does not chatter: its F is the converged (rtol 1e-10) solution, sampled every 5 ms.
+    ref = run_tight(ARM, smc())
+    common = np.arange(0, 501, 5)  # 5 ms multiples in the 1 ms fixed grid
+    np.testing.assert_allclose(_np(tanh.ts)[common], _np(ref.ts)[:101], rtol=0, atol=1e-12)
+    F_ref = _np(ref.F)[:101]
+    np.testing.assert_allclose(
+        _np(tanh.F)[common], F_ref, rtol=0, atol=1e-3 * np.abs(F_ref).max()
+    )
+
+
+# --- 5. band-limited white noise ----------------------------------------------------------------
+
+
+def test_noise_statistics():
+    power = jnp.array([0.5, 2.0, 1e-3])
+    Ts = 0.01
+    noise = gdsmc.BandLimitedWhiteNoise(power, Ts, jax.random.key(3), 3)
+    n = 20_000
+    ts = (np.arange(n) + 0.5) * Ts
+    d = _np(jax.vmap(noise)(jnp.asarray(ts)))
+    expected = np.sqrt(_np(power) / Ts)
+    np.testing.assert_allclose(_np(noise.std), expected, rtol=1e-14)
+    # Sample std of n Gaussians: relative standard error 1/sqrt(2n) = 0.5%; allow 5 of them.
+    np.testing.assert_allclose(d.std(axis=0), expected, rtol=5 / math.sqrt(2 * n))
+    assert np.all(np.abs(d.mean(axis=0)) < 5 * expected / math.sqrt(n))
+    z = d / expected
+    assert np.abs(np.corrcoef(z.T) - np.eye(3)).max() < 5 / math.sqrt(n)  # channels independent
+    lag1 = np.mean(z[1:] * z[:-1], axis=0)
+    assert np.all(np.abs(lag1) < 5 / math.sqrt(n))  # samples independent
+
+
+def test_noise_is_held_within_each_sample():
+    Ts = 0.004
+    noise = gdsmc.BandLimitedWhiteNoise(1.0, Ts, jax.random.key(0), 6)
+    k = np.arange(200)
+    f = jax.jit(jax.vmap(noise))
+    at_centre = _np(f(jnp.asarray((k + 0.5) * Ts)))
+    for frac in (0.0, 1e-6, 0.25, 0.7, 1 - 1e-6):
+        np.testing.assert_array_equal(_np(f(jnp.asarray((k + frac) * Ts))), at_centre)
+    # and it really changes from one sample to the next
+    assert np.all(np.any(at_centre[1:] != at_centre[:-1], axis=1))
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG: BandLimitedWhiteNoise.sample_index adds a relative nudge _EDGE = 1e-9 before "
+    "floor, so d(t) already returns sample k+1 for t in [(k+1)Ts - 1e-9 Ts, (k+1)Ts), e.g. at "
+    "prevbefore((k+1)Ts): exactly where diffrax's ClipStepSizeController ends the step before "
+    "a jump. Each step landing on a jump then sees the next sample at its last stage and is "
+    "rejected; the solver creeps up to each jump (see test_noise_disturbance_rejects_few_steps).",
+)
+def test_noise_left_limit_at_each_jump_is_the_held_sample():
+    Ts = 0.01
+    noise = gdsmc.BandLimitedWhiteNoise(1.0, Ts, jax.random.key(0), 6)
+    jumps = noise.jump_ts(0.5)
+    before = np.nextafter(jumps, -np.inf)  # diffrax's prevbefore(jump)
+    f = jax.jit(jax.vmap(noise))
+    np.testing.assert_array_equal(_np(f(jnp.asarray(before))), _np(f(jnp.asarray(jumps - Ts / 2))))
+
+
+def test_noise_keys_and_jump_times():
+    Ts = 0.01
+    ts = jnp.asarray((np.arange(50) + 0.5) * Ts)
+
+    def sample(key):
+        return _np(jax.vmap(gdsmc.BandLimitedWhiteNoise(2.0, Ts, key, 4))(ts))
+
+    np.testing.assert_array_equal(sample(jax.random.key(5)), sample(jax.random.key(5)))
+    a, b = sample(jax.random.key(5)), sample(jax.random.key(6))
+    assert not np.any(a == b)
+    assert abs(np.corrcoef(a.ravel(), b.ravel())[0, 1]) < 0.2
+    noise = gdsmc.BandLimitedWhiteNoise(2.0, Ts, jax.random.key(5), 4)
+    for t1 in (0.05, 0.055, 0.0999, 0.1, 0.1001, 0.005, 1.0):
+        got = noise.jump_ts(t1)
+        want = [k * Ts for k in range(1, 1000) if k * Ts < t1 and not math.isclose(k * Ts, t1)]
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=0, err_msg=str(t1))
+        # each one is a change of sample
+        for t in got:
+            assert np.any(_np(noise(t - Ts / 2)) != _np(noise(t + Ts / 2)))
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(power=-1.0, sample_time=0.01), r"BandLimitedWhiteNoise\.power must be >= 0"),
+        (dict(power=math.nan, sample_time=0.01), r"BandLimitedWhiteNoise\.power must be finite"),
+        (dict(power=1.0, sample_time=0.0), r"BandLimitedWhiteNoise\.sample_time must be > 0"),
+    ],
+)
+def test_noise_refuses_bad_values(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        gdsmc.BandLimitedWhiteNoise(key=jax.random.key(0), n=6, **kwargs)
+
+
+def test_relative_noise_is_level_times_rms_of_u(noise, pd_run):
+    """std_i = 0.4 × RMS_t(u_i) of the undisturbed run (the same run as `pd_run`)."""
+    u = _np(pd_run.u)
+    rms = np.sqrt(np.mean(u**2, axis=0))
+    np.testing.assert_allclose(_np(noise.std), 0.4 * rms, rtol=1e-10)
+    np.testing.assert_allclose(_np(noise.power), (0.4 * rms) ** 2 * SAMPLE_TIME, rtol=1e-10)
+    assert noise.sample_time == SAMPLE_TIME and noise.n == 6
+    # u really is D(q)(-λė) + bias - K tanh(S/φ) at the saved states: B F = u.
+    B = _np(jax.vmap(ARM.input_matrix)(pd_run.q))
+    np.testing.assert_allclose(np.einsum("tij,tj->ti", B, _np(pd_run.F)), u, rtol=1e-9, atol=1e-9)
+
+
+def test_noise_disturbance_rejects_few_steps(noise, noisy_run):
+    traj = noisy_run
+    assert bool(traj.ok)
+    steps, rejected = int(traj.stats["num_steps"]), int(traj.stats["num_rejected_steps"])
+    print(
+        f"\nnoise over {T1_NOISE} s ({round(T1_NOISE / SAMPLE_TIME)} samples): {steps} steps, "
+        f"{rejected} rejected ({100 * rejected / steps:.1f}%)"
+    )
+    assert rejected < 0.25 * steps
+    # The disturbance acts: the same run with zero noise power differs.
+    quiet = run_noise(eqx.tree_at(lambda d: d.power, noise, jnp.zeros_like(noise.power)))
+    assert np.abs(_np(traj.q) - _np(quiet.q)).max() > 1e-5
+
+
+# --- 6. metrics and failures ------------------------------------------------------------------
+
+
+def test_summary_finite_on_good_run(pd_run):
+    m = summary(pd_run, REF)
+    assert set(m) == set(SUMMARY_KEYS)
+    for key, value in m.items():
+        assert np.all(np.isfinite(_np(value))), key
+    assert _np(m["rms_error_joint"]).shape == (6,)
+    np.testing.assert_allclose(m["rms_error"], np.sqrt(np.mean(_np(pd_run.e) ** 2)), rtol=1e-12)
+
+
+def test_max_steps_failure():
+    kwargs = dict(ts=TS, solver=diffrax.Tsit5(), max_steps=50)
+    traj = gdsmc.simulate(ARM, smc(), REF, T1, throw=False, **kwargs)
+    assert not bool(traj.ok)
+    assert traj.result == diffrax.RESULTS.max_steps_reached
+    with pytest.raises(RuntimeError, match=r"hit max_steps=50"):
+        gdsmc.simulate(ARM, smc(), REF, T1, **kwargs)
+
+
+def test_nan_trajectory_is_never_ok():
+    """A NaN start: RK4 (no error control, no rejection) carries it through and the
+    divergence test (|q| > 1e3) is false for NaN, so only the finiteness check catches it."""
+    q0 = REF.q0.at[2].set(jnp.nan)
+    traj = run_fixed(smc(switching="tanh"), q0=q0, throw=False)
+    assert traj.result == diffrax.RESULTS.successful
+    assert np.isnan(_np(traj.q)).any()
+    assert not bool(traj.ok)
+    with pytest.raises(RuntimeError, match=r"non-finite"):
+        run_fixed(smc(switching="tanh"), q0=q0)
+
+
+@pytest.mark.parametrize("t1", [0.0, -1.0, math.nan])
+def test_bad_t1(t1):
+    with pytest.raises(ValueError, match=r"t1 must be > 0"):
+        gdsmc.simulate(ARM, smc(), REF, t1)
+
+
+@pytest.mark.parametrize(
+    "ts",
+    [
+        np.linspace(-0.1, 1.0, 11),
+        np.linspace(0.0, T1 + 1e-6, 11),
+        np.zeros((2, 3)),
+        np.zeros(0),
+        np.array([0.0, 1.0, 0.5]),
+    ],
+    ids=["negative", "past-t1", "2-D", "empty", "decreasing"],
+)
+def test_bad_ts(ts):
+    with pytest.raises(ValueError, match=r"simulate: ts must be"):
+        gdsmc.simulate(ARM, smc(), REF, T1, ts=ts)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG: simulate's ts check (min < 0 or max > t1) is False for NaN, so a grid with a "
+    "NaN is accepted and the solve runs.",
+)
+def test_nan_in_ts_is_refused():
+    ts = np.linspace(0.0, T1_FIXED, 501)
+    ts[250] = np.nan
+    with pytest.raises(ValueError, match=r"simulate: ts must be"):
+        run_fixed(smc(switching="tanh"), ts=ts, throw=False)
+
+
+# --- 7. jit, vmap, grad ----------------------------------------------------------------------
+
+
+def test_jit_and_vmap_over_noise_keys(noise, noisy_run):
+    """eqx.filter_jit(eqx.filter_vmap(...)) over noises from split keys: element i equals the
+    plain run with noise i; different keys give different runs."""
+    keys = jnp.stack([jax.random.key(7), *jax.random.split(jax.random.key(8), 2)])
+    make = lambda k: gdsmc.BandLimitedWhiteNoise(noise.power, SAMPLE_TIME, k, 6)  # noqa: E731
+    batch = eqx.filter_vmap(make)(keys)
+
+    @eqx.filter_jit
+    @eqx.filter_vmap
+    def batched(d):
+        traj = run_noise(d)
+        return traj.q, traj.ok, traj.stats["num_steps"]
+
+    q, ok, steps = batched(batch)
+    assert q.shape == (3, TS_NOISE.size, 6) and bool(jnp.all(ok))
+    # element 0 has the fixture's key: the same run as the unbatched one
+    np.testing.assert_allclose(_np(q[0]), _np(noisy_run.q), rtol=0, atol=1e-9)
+    one = run_noise(make(keys[1]))
+    np.testing.assert_allclose(_np(q[1]), _np(one.q), rtol=0, atol=1e-9)
+    assert int(steps[1]) == int(one.stats["num_steps"])
+    assert np.abs(_np(q[1]) - _np(q[2])).max() > 1e-5
+
+
+def _loss(ctrl):  # not jitted: reuses the compiled `_tight` solve
+    return jnp.mean(run_tight(PLANT, ctrl, model=ARM).e ** 2)
+
+
+def test_grad_wrt_gains_matches_central_difference():
+    """Reverse mode through the solve, wrt every gain, vs central differences of mean(e²)
+    (perturbed plant, tight tolerances so that the discretisation error is far below h)."""
+    ctrl = smc()
+    grad = eqx.filter_jit(eqx.filter_grad(_loss))(ctrl)
+    loss = _loss
+    for leaf in jax.tree_util.tree_leaves(grad):
+        assert np.all(np.isfinite(_np(leaf)))
+    for name, index in [("lam", ()), ("K", 0), ("K", 3), ("phi", ())]:
+        value = getattr(ctrl, name)
+        h = 1e-5 * abs(float(value[index]))
+
+        def shifted(d, name=name, value=value, index=index):
+            return eqx.tree_at(lambda c: getattr(c, name), ctrl, value.at[index].add(d))
+
+        fd = float(loss(shifted(h)) - loss(shifted(-h))) / (2 * h)
+        ad = float(getattr(grad, name)[index])
+        print(f"\nd mean(e²)/d {name}[{index}]: AD {ad:.10g}, FD {fd:.10g}, rel {abs(ad - fd) / abs(fd):.1e}")
+        assert abs(ad) > 0
+        np.testing.assert_allclose(ad, fd, rtol=1e-4, err_msg=f"{name}[{index}]")
