@@ -161,19 +161,21 @@ def tune(
     **Returns:** a `TuneResult`.
     """
     n = reference.q0.shape[0]
+    if isinstance(tunable, str):
+        raise ValueError(f"tune: tunable must be a non-empty tuple of field names, got {tunable!r}")
     tunable = tuple(tunable)
+    # Check before broadcasting, so a missing field is a ValueError naming it.
+    _check(controller, tunable, gradient, steps, batch)
     controller = eqx.tree_at(
         lambda c: [getattr(c, name) for name in tunable],
         controller,
         [jnp.broadcast_to(getattr(controller, name), (n,)) for name in tunable],
     )
-    _check(controller, tunable, gradient, steps, batch)
     if (batch is not None or uncertainty) and not isinstance(plant, ContinuumArm):
         raise ValueError("tune: uncertainty/batch sampling needs a ContinuumArm plant")
     mode = AUTODIFF_MODE if gradient == "autodiff" else gradient
     key = jax.random.key(0) if key is None else key
     optimizer = optax.sgd(DEFAULT_LEARNING_RATE) if optimizer is None else optimizer
-    adjoint = diffrax.ForwardMode() if mode == "forward" else diffrax.RecursiveCheckpointAdjoint()
 
     noise_std = None
     if noise_level is not None:
@@ -188,62 +190,27 @@ def tune(
             **simulate_kwargs,
         ).std
 
-    def sample(k):
-        """One robust-tuning sample: a perturbed plant and a noise realisation."""
-        kp, kn = jax.random.split(k)
-        p = plant
-        if uncertainty:
-            p = ContinuumArm(plant.params.perturbed(kp, uncertainty), plant.rotation)
-        d = disturbance if noise_std is None else noise_for_std(noise_std, noise_sample_time, kn)
-        return p, d
+    objective = _Objective(
+        plant,
+        controller,
+        reference,
+        cost,
+        model,
+        disturbance,
+        noise_std,
+        simulate_kwargs,
+        t1,
+        tunable,
+        mode,
+        batch,
+        uncertainty,
+        noise_sample_time,
+        fd_step,
+    )
+    traces_before = _TRACES[0]
 
-    traces = [0]
-
-    def loss(theta, k):
-        traces[0] += 1  # runs only while tracing
-        ctrl = _set_gains(controller, tunable, theta)
-
-        def one(p, d):
-            traj = simulate(
-                p,
-                ctrl,
-                reference,
-                t1,
-                model=model,
-                disturbance=d,
-                adjoint=adjoint,
-                throw=False,
-                **simulate_kwargs,
-            )
-            return cost(traj, reference), traj.ok
-
-        if batch is None:
-            return one(plant, disturbance)
-        ks = jax.random.split(k, batch)
-        plants, dists = eqx.filter_vmap(sample)(ks)
-        c, ok = eqx.filter_vmap(one)(plants, dists)
-        return jnp.mean(c), jnp.all(ok)
-
-    @eqx.filter_jit
     def evaluate(theta, k):
-        if mode == "reverse":
-            (c, ok), g = jax.value_and_grad(loss, has_aux=True)(theta, k)
-        elif mode == "forward":
-
-            def with_aux(th):
-                c, ok = loss(th, k)
-                return c, (c, ok)
-
-            g, (c, ok) = jax.jacfwd(with_aux, has_aux=True)(theta)
-        else:
-            flat, unravel = ravel_pytree(theta)
-            eye = fd_step * jnp.eye(flat.size, dtype=flat.dtype)
-            points = jnp.concatenate([flat[None], flat + eye, flat - eye])
-            cs, oks = jax.vmap(lambda x: loss(unravel(x), k))(points)
-            c, ok = cs[0], jnp.all(oks)
-            g = unravel((cs[1 : 1 + flat.size] - cs[1 + flat.size :]) / (2 * fd_step))
-        finite = jnp.isfinite(c) & jnp.all(jnp.isfinite(ravel_pytree(g)[0]))
-        return c, g, ok & finite
+        return _evaluate(objective, theta, k)
 
     log_bounds = {name: (np.log(lo), np.log(hi)) for name, (lo, hi) in (bounds or {}).items()}
     for name in log_bounds:
@@ -339,8 +306,96 @@ def tune(
         initial_cost=state["j0"],
         history=history,
         message=message,
-        traces=traces[0],
+        traces=_TRACES[0] - traces_before,
     )
+
+
+_TRACES = [0]  # objective traces, process-wide: TuneResult.traces is this call's share
+
+
+class _Objective(eqx.Module):
+    """The tuning objective as a pytree, so that `_evaluate` compiles once per problem
+    structure, across `tune` calls, not once per call."""
+
+    plant: Plant
+    controller: AbstractController
+    reference: AbstractReference
+    cost: Callable
+    model: Plant | None
+    disturbance: eqx.Module | None
+    noise_std: jax.Array | None
+    simulate_kwargs: dict
+    t1: float = eqx.field(static=True)
+    tunable: tuple[str, ...] = eqx.field(static=True)
+    mode: str = eqx.field(static=True)
+    batch: int | None = eqx.field(static=True)
+    uncertainty: float = eqx.field(static=True)
+    noise_sample_time: float = eqx.field(static=True)
+    fd_step: float = eqx.field(static=True)
+
+    def sample(self, k):
+        """One robust-tuning sample: a perturbed plant and a noise realisation."""
+        kp, kn = jax.random.split(k)
+        p, d = self.plant, self.disturbance
+        if self.uncertainty:
+            p = ContinuumArm(p.params.perturbed(kp, self.uncertainty), p.rotation)
+        if self.noise_std is not None:
+            d = noise_for_std(self.noise_std, self.noise_sample_time, kn)
+        return p, d
+
+    def loss(self, theta, k):
+        """(mean cost, all solves ok) at log-gains `theta`, samples drawn from `k`."""
+        _TRACES[0] += 1  # runs only while tracing
+        ctrl = _set_gains(self.controller, self.tunable, theta)
+        adjoint = (
+            diffrax.ForwardMode()
+            if self.mode == "forward"
+            else diffrax.RecursiveCheckpointAdjoint()
+        )
+
+        def one(p, d):
+            traj = simulate(
+                p,
+                ctrl,
+                self.reference,
+                self.t1,
+                model=self.model,
+                disturbance=d,
+                adjoint=adjoint,
+                throw=False,
+                **self.simulate_kwargs,
+            )
+            return self.cost(traj, self.reference), traj.ok
+
+        if self.batch is None:
+            return one(self.plant, self.disturbance)
+        plants, dists = eqx.filter_vmap(self.sample)(jax.random.split(k, self.batch))
+        c, ok = eqx.filter_vmap(one)(plants, dists)
+        return jnp.mean(c), jnp.all(ok)
+
+
+@eqx.filter_jit
+def _evaluate(objective: _Objective, theta, k):
+    """(cost, gradient in log-gains, ok) by the objective's gradient mode."""
+    loss, fd_step = objective.loss, objective.fd_step
+    if objective.mode == "reverse":
+        (c, ok), g = jax.value_and_grad(loss, has_aux=True)(theta, k)
+    elif objective.mode == "forward":
+
+        def with_aux(th):
+            c, ok = loss(th, k)
+            return c, (c, ok)
+
+        g, (c, ok) = jax.jacfwd(with_aux, has_aux=True)(theta)
+    else:
+        flat, unravel = ravel_pytree(theta)
+        eye = fd_step * jnp.eye(flat.size, dtype=flat.dtype)
+        points = jnp.concatenate([flat[None], flat[None] + eye, flat[None] - eye])
+        cs, oks = jax.vmap(lambda x: loss(unravel(x), k))(points)
+        c, ok = cs[0], jnp.all(oks)
+        g = unravel((cs[1 : 1 + flat.size] - cs[1 + flat.size :]) / (2 * fd_step))
+    finite = jnp.isfinite(c) & jnp.all(jnp.isfinite(ravel_pytree(g)[0]))
+    return c, g, ok & finite
 
 
 def _norm(g, j0):

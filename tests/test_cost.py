@@ -94,7 +94,9 @@ def test_error_scale_is_step_amplitude_with_ones_for_still_joints():
     assert scale[2] == 1.0 and scale[5] == 1.0  # exactly 1 where the joint does not move
     # An explicit scale overrides the amplitudes.
     given = np.arange(1.0, N + 1)
-    np.testing.assert_array_equal(TrackingCost(scale=jnp.asarray(given)).error_scale(REF, 1.0), given)
+    np.testing.assert_array_equal(
+        TrackingCost(scale=jnp.asarray(given)).error_scale(REF, 1.0), given
+    )
 
 
 @pytest.mark.parametrize("ts", [TS_UNIFORM, TS_NONUNIFORM], ids=["uniform", "nonuniform"])

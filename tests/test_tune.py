@@ -1,0 +1,429 @@
+"""gdsmc.tune and the gradients it descends (PAPER.md §3).
+
+1. The exact gradient of cost∘simulate in λ and K, by reverse mode (`jax.grad`) and
+   forward mode (`jax.jvp`, diffrax `ForwardMode`), against central finite differences.
+2. `tune` itself: it lowers the cost, FD mode agrees with autodiff, rejected steps,
+   checkpoints, no retrace, robust (batched) tuning, bad input.
+
+Compile budget. Every closed-loop solve compiles for tens of seconds on a CPU, and each
+`tune` call compiles its objective afresh, so this module keeps few configurations: one
+grid `TS` (101 points on [0, T1 = 0.5 s]) everywhere, two (surface, switching, noise)
+gradient configurations that between them cover every factor, and one `tune` run
+(`tuned`, module-scoped) that serves the cost-reduction, history, trace-count, bounds,
+FD-comparison and checkpoint tests at once.
+"""
+
+import os
+import pickle
+import shutil
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import gdsmc
+
+ARM = gdsmc.ContinuumArm()
+REF = gdsmc.default_step(ARM)
+PERTURBED = gdsmc.ContinuumArm(ARM.params.perturbed(jax.random.key(1), 0.2))
+T1 = 0.5
+TS = np.linspace(0.0, T1, 101)
+K_WORKING = np.array([20.0, 20, 20, 0.5, 0.2, 0.1])
+WORKING = gdsmc.SlidingModeController(lam=5.0, K=jnp.asarray(K_WORKING), phi=0.2)
+# Ten times too soft everywhere: tuning has a lot to gain.
+POOR = gdsmc.SlidingModeController(lam=1.0, K=jnp.asarray(K_WORKING / 10), phi=0.2)
+
+
+def rel_err(a, b):
+    return float(abs(a - b) / abs(b))
+
+
+# --- 1. gradients of cost∘simulate vs finite differences -------------------------------------
+
+# Tight tolerances so the finite differences resolve the derivative: at rtol = 1e-9 the
+# central difference in log-gain with h = 1e-5 agrees with the exact derivative to ~1e-8
+# (truncation ~h² ≈ 5e-10 relative; solver noise, measured, a few 1e-9), three orders
+# below the 1e-5 asserted.
+GRAD_TOLS = dict(rtol=1e-9, atol=1e-11)
+FD_H = 1e-5
+COST = gdsmc.TrackingCost()
+NOISE_STD = jnp.array([1.0, 1.0, 1.0, 0.05, 0.02, 0.01])
+
+
+def closed_loop_cost(theta, base, plant, model, disturbance, adjoint):
+    """J(log λ (6), log K (6)): the cost of the closed loop with those gains."""
+    ctrl = eqx.tree_at(lambda c: (c.lam, c.K), base, (jnp.exp(theta[:6]), jnp.exp(theta[6:])))
+    traj = gdsmc.simulate(
+        plant,
+        ctrl,
+        REF,
+        T1,
+        model=model,
+        disturbance=disturbance,
+        ts=TS,
+        adjoint=adjoint,
+        throw=False,
+        **GRAD_TOLS,
+    )
+    return COST(traj, REF), traj.ok
+
+
+@eqx.filter_jit
+def value_and_grad_reverse(theta, base, plant, model, disturbance):
+    """jax.grad through diffrax's RecursiveCheckpointAdjoint (reverse mode)."""
+    return jax.value_and_grad(closed_loop_cost, has_aux=True)(
+        theta, base, plant, model, disturbance, diffrax.RecursiveCheckpointAdjoint()
+    )
+
+
+@eqx.filter_jit
+def value_and_jvp_forward(theta, v, base, plant, model, disturbance):
+    """The directional derivative along v by jax.jvp through diffrax's ForwardMode."""
+
+    def f(th):
+        return closed_loop_cost(th, base, plant, model, disturbance, diffrax.ForwardMode())
+
+    c, dc, ok = jax.jvp(f, (theta,), (v,), has_aux=True)
+    return c, ok, dc
+
+
+# Two configurations cover every factor (each extra one costs ~2 min of compilation):
+# the paper's protocol, and everything else switched on at once.
+GRAD_CASES = {
+    "pd-tanh-clean-certain": dict(surface="pd", switching="tanh", noise=False, perturbed=False),
+    "pid-sat-noise-perturbed": dict(surface="pid", switching="sat", noise=True, perturbed=True),
+}
+
+
+@pytest.fixture(scope="module", params=list(GRAD_CASES), ids=list(GRAD_CASES))
+def grad_case(request):
+    spec = GRAD_CASES[request.param]
+    base = gdsmc.SlidingModeController(
+        lam=jnp.full(6, 5.0),
+        K=jnp.asarray(K_WORKING),
+        phi=0.2,
+        surface=spec["surface"],
+        switching=spec["switching"],
+    )
+    plant, model = (PERTURBED, ARM) if spec["perturbed"] else (ARM, None)
+    noise = gdsmc.noise_for_std(NOISE_STD, 0.005, jax.random.key(2)) if spec["noise"] else None
+    args = (base, plant, model, noise)
+    # Not exactly the working gains, so no two λ (or K) entries coincide.
+    theta = jnp.log(jnp.concatenate([jnp.full(6, 5.0), jnp.asarray(K_WORKING)]))
+    theta = theta + 0.1 * jax.random.uniform(jax.random.key(3), (12,), minval=-1.0, maxval=1.0)
+    (c, ok), g = value_and_grad_reverse(theta, *args)
+    assert bool(ok)
+
+    v = jax.random.normal(jax.random.key(4), (12,))
+    v = v / jnp.linalg.norm(v)
+    i = int(jnp.argmax(jnp.abs(g)))
+    directions = {"random": v, f"coordinate {i}": jnp.zeros(12).at[i].set(1.0)}
+    out = {"cost": float(c), "grad": np.asarray(g), "directions": {}}
+    for name, d in directions.items():
+        c0, ok0, jvp = value_and_jvp_forward(theta, d, *args)
+        cp, okp, _ = value_and_jvp_forward(theta + FD_H * d, d, *args)
+        cm, okm, _ = value_and_jvp_forward(theta - FD_H * d, d, *args)
+        assert bool(ok0 & okp & okm)
+        out["directions"][name] = dict(
+            reverse=float(g @ d),
+            forward=float(jvp),
+            fd=float((cp - cm) / (2 * FD_H)),
+            cost_forward=float(c0),
+        )
+    print(request.param, out["directions"])
+    return out
+
+
+def test_gradient_check_is_meaningful(grad_case):
+    """Every direction tested has a derivative well above the FD resolution, and the
+    random direction mixes all twelve gains."""
+    g = grad_case["grad"]
+    assert np.all(np.isfinite(g)) and np.all(g != 0)
+    for name, d in grad_case["directions"].items():
+        assert abs(d["reverse"]) > 1e-3 * np.linalg.norm(g), name
+        # The forward pass of the jvp is the same cost.
+        assert rel_err(d["cost_forward"], grad_case["cost"]) < 1e-12
+
+
+def test_reverse_mode_gradient_matches_fd(grad_case):
+    for name, d in grad_case["directions"].items():
+        assert rel_err(d["reverse"], d["fd"]) < 1e-5, (name, d)
+
+
+def test_forward_mode_gradient_matches_fd_and_reverse(grad_case):
+    for name, d in grad_case["directions"].items():
+        assert rel_err(d["forward"], d["fd"]) < 1e-5, (name, d)
+        # Both differentiate the same discrete solve: agreement to rounding.
+        assert rel_err(d["forward"], d["reverse"]) < 1e-9, (name, d)
+
+
+# --- 2. tune ---------------------------------------------------------------------------------
+
+TUNE_KW = dict(ts=TS, progress=False)
+# Plain gradient descent on J/J0 in log-gains, with a step large enough to make progress in
+# a few iterations on the short horizon (the default 0.5 is tuned for the 10 s test).
+LR = 5.0
+STEPS = 15
+LAM_BOUNDS = (0.5, 4.0)
+CHECKPOINT_EVERY = 4
+RESUME_FROM = 5  # the callback at iteration 5 copies the checkpoint of iteration 4
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory):
+    """One run from the poor start, shared by several tests: bounds on λ, a checkpoint
+    every 4 iterations, and a copy of the checkpoint taken mid-run by the callback."""
+    folder = tmp_path_factory.mktemp("tune")
+    path, mid = folder / "run.pkl", folder / "mid.pkl"
+    seen = []
+
+    def callback(it, cost, ctrl):
+        seen.append((it, cost, ctrl))
+        if it == RESUME_FROM:
+            shutil.copy(path, mid)
+
+    result = gdsmc.tune(
+        ARM,
+        POOR,
+        REF,
+        T1,
+        optimizer=optax.sgd(LR),
+        steps=STEPS,
+        bounds={"lam": LAM_BOUNDS},
+        checkpoint=path,
+        checkpoint_every=CHECKPOINT_EVERY,
+        callback=callback,
+        **TUNE_KW,
+    )
+    return dict(result=result, folder=folder, path=path, mid=mid, seen=seen)
+
+
+def test_tune_lowers_the_cost(tuned):
+    r = tuned["result"]
+    cost = r.history["cost"]
+    print("tune: cost", cost[0], "->", cost[-1], f"({cost[-1] / cost[0]:.3f} of the start)")
+    assert r.message == f"completed {STEPS} iterations"
+    assert r.initial_cost == cost[0]
+    assert cost[-1] < 0.5 * cost[0]
+    assert r.best_cost == cost.min() <= cost[-1]
+    # Gradient descent with no rejected step: the cost falls at every iteration.
+    assert np.all(np.diff(cost) < 0)
+    np.testing.assert_array_equal(r.history["step_scale"], np.ones(STEPS + 1))
+
+
+def test_tune_history_and_gains(tuned):
+    r = tuned["result"]
+    h = r.history
+    assert set(h) == {"cost", "grad_norm", "step_scale", "time", "lam", "K"}
+    for key in ("cost", "grad_norm", "step_scale", "time"):
+        assert h[key].shape == (STEPS + 1,), key
+    assert h["lam"].shape == h["K"].shape == (STEPS + 1, 6)
+    assert np.all(np.diff(h["time"]) >= 0) and h["time"][0] == 0.0
+    assert np.all(h["grad_norm"] > 0) and np.all(np.isfinite(h["grad_norm"]))
+    # Start: the poor gains, broadcast; end: the returned controller.
+    np.testing.assert_allclose(h["lam"][0], np.ones(6), rtol=1e-15)
+    np.testing.assert_allclose(h["K"][0], K_WORKING / 10, rtol=1e-15)
+    np.testing.assert_array_equal(np.asarray(r.controller.lam), h["lam"][-1])
+    np.testing.assert_array_equal(np.asarray(r.controller.K), h["K"][-1])
+    assert r.controller.surface == POOR.surface and r.controller.switching == POOR.switching
+    np.testing.assert_array_equal(r.controller.phi, POOR.phi)
+    for name in ("lam", "K"):
+        assert np.all(np.isfinite(h[name])) and np.all(h[name] > 0)
+    # The callback saw every accepted iterate.
+    assert [s[0] for s in tuned["seen"]] == list(range(1, STEPS + 1))
+    np.testing.assert_array_equal([s[1] for s in tuned["seen"]], h["cost"][1:])
+    np.testing.assert_array_equal(tuned["seen"][-1][2].K, h["K"][-1])
+
+
+def test_tune_respects_bounds(tuned):
+    lam = tuned["result"].history["lam"]
+    lo, hi = LAM_BOUNDS
+    assert np.all(lam >= lo * (1 - 1e-12)) and np.all(lam <= hi * (1 + 1e-12))
+    # The bound was active (the unconstrained descent takes λ above 4), so it was tested.
+    np.testing.assert_allclose(lam.max(), hi, rtol=1e-12)
+
+
+def test_tune_traces_once(tuned):
+    assert tuned["result"].traces == 1
+
+
+def test_fd_mode_agrees_with_autodiff(tuned):
+    """Two iterations with central differences land where autodiff's did.
+
+    With sgd the step is LR * g / J0, so the gain difference measures the gradient
+    difference directly: FD at the default rtol = 1e-6 and h = 1e-5 in log-gain is
+    accurate to ~1e-4 relative, ie ~5e-5 in log-gain here."""
+    r_ad = tuned["result"]
+    r_fd = gdsmc.tune(
+        ARM,
+        POOR,
+        REF,
+        T1,
+        optimizer=optax.sgd(LR),
+        steps=2,
+        bounds={"lam": LAM_BOUNDS},
+        gradient="fd",
+        **TUNE_KW,
+    )
+    assert r_fd.traces == 1
+    np.testing.assert_allclose(r_fd.history["cost"], r_ad.history["cost"][:3], rtol=1e-6)
+    for name in ("lam", "K"):
+        step = np.log(r_ad.history[name][2]) - np.log(r_ad.history[name][0])
+        diff = np.log(r_fd.history[name][1:3]) - np.log(r_ad.history[name][1:3])
+        print(f"fd vs autodiff, {name}: max |Δ log gain| {np.abs(diff).max():.2e}")
+        assert np.abs(diff).max() < 1e-3 * np.abs(step).max(), name
+
+
+def _same_history(a, b):
+    for key in a:
+        if key != "time":
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_checkpoints_resume_exactly(tuned):
+    r, folder = tuned["result"], tuned["folder"]
+    # Atomic writes: nothing but the checkpoint (and the test's copy) in the folder.
+    assert sorted(os.listdir(folder)) == ["mid.pkl", "run.pkl"]
+    # The mid-run copy holds iteration RESUME_FROM - 1 (a multiple of checkpoint_every).
+    with open(tuned["mid"], "rb") as f:
+        assert int(pickle.load(f)["iteration"]) == RESUME_FROM - 1
+    resumed = gdsmc.tune(
+        ARM,
+        POOR,
+        REF,
+        T1,
+        optimizer=optax.sgd(LR),
+        steps=STEPS,
+        bounds={"lam": LAM_BOUNDS},
+        checkpoint=tuned["mid"],
+        checkpoint_every=CHECKPOINT_EVERY,
+        resume=True,
+        **TUNE_KW,
+    )
+    _same_history(resumed.history, r.history)
+    np.testing.assert_array_equal(resumed.controller.lam, r.controller.lam)
+    np.testing.assert_array_equal(resumed.controller.K, r.controller.K)
+    np.testing.assert_array_equal(resumed.best.K, r.best.K)
+    assert resumed.best_cost == r.best_cost and resumed.initial_cost == r.initial_cost
+    assert resumed.traces == 1
+    assert sorted(os.listdir(folder)) == ["mid.pkl", "run.pkl"]
+    # The last iteration (15, not a multiple of checkpoint_every) was written too: resuming
+    # the finished run does nothing and returns the same result.
+    done = gdsmc.tune(
+        ARM,
+        POOR,
+        REF,
+        T1,
+        optimizer=optax.sgd(LR),
+        steps=STEPS,
+        checkpoint=tuned["path"],
+        resume=True,
+        **TUNE_KW,
+    )
+    assert done.traces == 0
+    _same_history(done.history, r.history)
+    np.testing.assert_array_equal(done.controller.K, r.controller.K)
+
+
+# --- rejected steps ---------------------------------------------------------------------
+
+
+class NaNAboveLam(eqx.Module):
+    """TrackingCost, but NaN when the largest λ exceeds `limit`: a stand-in for a cost that
+    blows up when a step goes too far. λ is read off the trajectory: the run starts at rest
+    on the step, so S(0) = λ e(0) exactly."""
+
+    limit: float
+
+    def __call__(self, traj, reference):
+        lam = traj.S[0] / traj.e[0]
+        c = gdsmc.TrackingCost()(traj, reference)
+        return jnp.where(jnp.max(lam) > self.limit, jnp.nan, c)
+
+
+def test_nan_steps_are_rejected_then_tuning_stops():
+    """Sign-SGD moves every log-gain by exactly ±0.4 × step scale. From λ = 1 (the gradient
+    raises λ), with NaN above λ = e^0.3 and max_retries = 1:
+    iteration 1: scale 1 (λ = e^0.4) NaN, rejected; scale 1/2 (λ = e^0.2) accepted;
+    iteration 2: scale 1 (e^0.6) and 1/2 (e^0.4) both NaN: tuning stops with a warning and
+    returns the best controller so far."""
+    with pytest.warns(UserWarning, match=r"stopped at iteration 1: 2 tries"):
+        r = gdsmc.tune(
+            ARM,
+            POOR,
+            REF,
+            T1,
+            cost=NaNAboveLam(limit=float(np.exp(0.3))),
+            optimizer=optax.sign_sgd(0.4),
+            steps=5,
+            max_retries=1,
+            **TUNE_KW,
+        )
+    assert r.message.startswith("stopped at iteration 1")
+    assert "best controller" in r.message
+    h = r.history
+    np.testing.assert_array_equal(h["step_scale"], [1.0, 0.5])
+    assert np.all(np.isfinite(h["cost"])) and h["cost"][1] < h["cost"][0]
+    # The accepted half step: every log λ moved by 0.2 (upwards, by the gradient's sign).
+    np.testing.assert_allclose(np.log(h["lam"][1]), np.full(6, 0.2), rtol=1e-12)
+    for ctrl in (r.controller, r.best):
+        assert np.all(np.isfinite(ctrl.lam)) and np.all(np.isfinite(ctrl.K))
+        assert np.all(ctrl.lam < np.exp(0.3))
+    np.testing.assert_array_equal(r.best.lam, h["lam"][1])
+    assert r.best_cost == h["cost"][1]
+
+
+# --- robust tuning ----------------------------------------------------------------------
+
+ROBUST = dict(batch=2, uncertainty=0.2, noise_level=0.4, steps=2, key=jax.random.key(7))
+
+
+@pytest.fixture(scope="module")
+def resampled():
+    return gdsmc.tune(ARM, WORKING, REF, T1, resample=True, **ROBUST, **TUNE_KW)
+
+
+def test_robust_tuning_resampled(resampled):
+    r = resampled
+    assert r.message == "completed 2 iterations"
+    assert np.all(np.isfinite(r.history["cost"]))
+    for name in ("lam", "K"):
+        g = r.history[name]
+        assert np.all(np.isfinite(g)) and np.all(g > 0)
+        assert not np.array_equal(g[-1], g[0])  # it moved
+
+
+def test_robust_tuning_fixed_sample_is_deterministic(resampled):
+    """resample=False keeps one sample: with the gains held (learning rate 0), every
+    iteration evaluates exactly the same objective; and its first sample is the resampled
+    run's first one."""
+    r = gdsmc.tune(
+        ARM, WORKING, REF, T1, resample=False, optimizer=optax.sgd(0.0), **ROBUST, **TUNE_KW
+    )
+    assert np.all(np.isfinite(r.history["cost"]))
+    np.testing.assert_array_equal(r.history["cost"], np.full(3, r.initial_cost))
+    np.testing.assert_allclose(r.initial_cost, resampled.initial_cost, rtol=1e-12)
+
+
+# --- bad input ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(gradient="adjoint"), "'adjoint'"),
+        (dict(steps=-1), "steps must be >= 0, got -1"),
+        (dict(tunable=("lam", "Kp")), "'Kp'"),
+        (dict(tunable="lam"), "tunable must be a non-empty tuple"),
+        (dict(tunable=()), "tunable must be a non-empty tuple"),
+        (dict(bounds={"phi": (0.1, 1.0)}), "'phi'"),
+        (dict(batch=0), "batch must be >= 1"),
+    ],
+)
+def test_bad_input(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        gdsmc.tune(ARM, WORKING, REF, T1, **{**TUNE_KW, **kwargs})
