@@ -268,6 +268,12 @@ def versions() -> dict:
 
     import gdsmc
 
-    return {"gdsmc": gdsmc.__version__, "jax": jax.__version__, "diffrax": diffrax.__version__,
-            "equinox": equinox.__version__, "optax": optax.__version__,
-            "numpy": numpy.__version__, "python": sys.version.split()[0]}  # fmt: skip
+    return {
+        "gdsmc": gdsmc.__version__,
+        "jax": jax.__version__,
+        "diffrax": diffrax.__version__,
+        "equinox": equinox.__version__,
+        "optax": optax.__version__,
+        "numpy": numpy.__version__,
+        "python": sys.version.split()[0],
+    }

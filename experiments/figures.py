@@ -11,8 +11,10 @@ import numpy as np  # noqa: E402
 JOINTS = ("s1 [m]", "s2 [m]", "s3 [m]", "θ1 [rad]", "θ2 [rad]", "θ3 [rad]")
 ERRORS = ("e s1 [m]", "e s2 [m]", "e s3 [m]", "e θ1 [rad]", "e θ2 [rad]", "e θ3 [rad]")
 FORCES = ("F11 [N]", "F21 [N]", "F12 [N]", "F22 [N]", "F13 [N]", "F23 [N]")
-STYLE = {"smc": dict(color="tab:orange", label="trial-and-error SMC"),
-         "gdsmc": dict(color="tab:blue", label="GD-SMC")}  # fmt: skip
+STYLE = {
+    "smc": dict(color="tab:orange", label="trial-and-error SMC"),
+    "gdsmc": dict(color="tab:blue", label="GD-SMC"),
+}
 
 
 def _grid(title):
@@ -63,12 +65,22 @@ def comparison_figures(out, path):
     ref = out["ref"]
     for name, cond, field, title, labels in (
         ("fig5_tracking.png", "nominal", "q", "Fig. 5: step tracking, no disturbance", JOINTS),
-        ("fig6_tracking_disturbed.png", "disturbed", "q",
-         "Fig. 6: step tracking, 40% band-limited noise", JOINTS),
+        (
+            "fig6_tracking_disturbed.png",
+            "disturbed",
+            "q",
+            "Fig. 6: step tracking, 40% band-limited noise",
+            JOINTS,
+        ),
         ("fig7_forces.png", "nominal", "F", "Fig. 7: actuator forces, no disturbance", FORCES),
-        ("fig8_forces_disturbed.png", "disturbed", "F",
-         "Fig. 8: actuator forces, 40% band-limited noise", FORCES),
-    ):  # fmt: skip
+        (
+            "fig8_forces_disturbed.png",
+            "disturbed",
+            "F",
+            "Fig. 8: actuator forces, 40% band-limited noise",
+            FORCES,
+        ),
+    ):
         fig, axes = _grid(title)
         for ctrl in ("smc", "gdsmc"):
             tr = out["trajs"][ctrl][cond]

@@ -33,16 +33,25 @@ from common import (
 
 CONDITIONS = ("nominal", "disturbed", "uncertain")
 CONTROLLERS = ("smc", "gdsmc")
-METRIC_KEYS = ("rms_error", "overshoot_pct", "settling_time", "control_rms", "chattering",
-               "iae", "control_peak")  # fmt: skip
+METRIC_KEYS = (
+    "rms_error",
+    "overshoot_pct",
+    "settling_time",
+    "control_rms",
+    "chattering",
+    "iae",
+    "control_peak",
+)
 
 # The paper's reported numbers (PAPER.md §4). Its "percent increase" arithmetic on them is
 # wrong and is not reproduced.
 PAPER = {
     "overshoot_pct": {"disturbed": {"smc": 1.2, "gdsmc": 0.5}},
-    "rms_error": {"nominal": {"smc": 1e-7, "gdsmc": 1.2e-6},
-                  "disturbed": {"smc": 0.22e-4, "gdsmc": 11e-4}},
-}  # fmt: skip
+    "rms_error": {
+        "nominal": {"smc": 1e-7, "gdsmc": 1.2e-6},
+        "disturbed": {"smc": 0.22e-4, "gdsmc": 11e-4},
+    },
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,15 +114,17 @@ def run(cfg: Config) -> dict:
     timings = {}
     t = time.perf_counter()
     a = cfg.arm
-    arm = gdsmc.ContinuumArm(gdsmc.ArmParams(m=a.m, I=a.I, k=a.k, c=a.c, l=a.l, s0=a.s0, g=a.g),
-                             rotation=a.rotation)  # fmt: skip
+    arm = gdsmc.ContinuumArm(
+        gdsmc.ArmParams(m=a.m, I=a.I, k=a.k, c=a.c, l=a.l, s0=a.s0, g=a.g), rotation=a.rotation
+    )
     ref = gdsmc.default_step(arm, cfg.reference.amplitude)
     t1 = cfg.reference.t1
     c = cfg.controller
-    smc = gdsmc.SlidingModeController(jnp.asarray(c.lam), jnp.asarray(c.K), c.phi,
-                                      surface=c.surface, switching=c.switching)  # fmt: skip
+    smc = gdsmc.SlidingModeController(
+        jnp.asarray(c.lam), jnp.asarray(c.K), c.phi, surface=c.surface, switching=c.switching
+    )
     solver = None if cfg.solver.name == "default" else getattr(diffrax, cfg.solver.name)()
-    sim = {"solver": solver, "rtol": cfg.solver.rtol, "atol": cfg.solver.atol}  # fmt: skip
+    sim = {"solver": solver, "rtol": cfg.solver.rtol, "atol": cfg.solver.atol}
     cost = gdsmc.TrackingCost()
     tc = cfg.tuning
     opt = getattr(optax, tc.optimizer)(tc.learning_rate)
@@ -121,27 +132,39 @@ def run(cfg: Config) -> dict:
 
     t = time.perf_counter()
     print(f"tuning λ, K by gradient descent ({tc.steps} steps, {tc.gradient} gradient)...")
-    result = gdsmc.tune(arm, smc, ref, t1, cost=cost, optimizer=opt, steps=tc.steps,
-                        gradient=tc.gradient, **sim)  # fmt: skip
+    result = gdsmc.tune(
+        arm, smc, ref, t1, cost=cost, optimizer=opt, steps=tc.steps, gradient=tc.gradient, **sim
+    )
     gd = result.best
     timings["tuning (incl. compilation)"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    noise = gdsmc.relative_noise(arm, smc, ref, t1, level=cfg.noise.level,
-                                 sample_time=cfg.noise.sample_time,
-                                 key=jax.random.key(cfg.noise.seed), **sim)  # fmt: skip
+    noise = gdsmc.relative_noise(
+        arm,
+        smc,
+        ref,
+        t1,
+        level=cfg.noise.level,
+        sample_time=cfg.noise.sample_time,
+        key=jax.random.key(cfg.noise.seed),
+        **sim,
+    )
     perturbed = gdsmc.ContinuumArm(
         arm.params.perturbed(jax.random.key(cfg.uncertainty.seed), cfg.uncertainty.rel),
         rotation=a.rotation,
     )
-    setups = {"nominal": (arm, None, None), "disturbed": (arm, None, noise),
-              "uncertain": (perturbed, arm, None)}  # fmt: skip
+    setups = {
+        "nominal": (arm, None, None),
+        "disturbed": (arm, None, noise),
+        "uncertain": (perturbed, arm, None),
+    }
     trajs, results = {}, {}
     for name, ctrl in (("smc", smc), ("gdsmc", gd)):
         trajs[name], results[name] = {}, {}
         for cond, (plant, model, dist) in setups.items():
-            tr = gdsmc.simulate(plant, ctrl, ref, t1, model=model, disturbance=dist,
-                                throw=False, **sim)  # fmt: skip
+            tr = gdsmc.simulate(
+                plant, ctrl, ref, t1, model=model, disturbance=dist, throw=False, **sim
+            )
             trajs[name][cond] = tr
             m = gdsmc.metrics.summary(tr, ref)
             row = {k: float(m[k]) for k in METRIC_KEYS}
@@ -159,8 +182,18 @@ def run(cfg: Config) -> dict:
         ctrl = eqx_set(smc, lam=hist["lam"][i], K=hist["K"][i])
         snapshots.append((int(i), gdsmc.simulate(arm, ctrl, ref, t1, throw=False, **sim)))
     timings["evaluation"] = time.perf_counter() - t
-    return {"arm": arm, "ref": ref, "smc": smc, "gd": gd, "tune": result, "noise": noise,
-            "trajs": trajs, "results": results, "snapshots": snapshots, "timings": timings}  # fmt: skip
+    return {
+        "arm": arm,
+        "ref": ref,
+        "smc": smc,
+        "gd": gd,
+        "tune": result,
+        "noise": noise,
+        "trajs": trajs,
+        "results": results,
+        "snapshots": snapshots,
+        "timings": timings,
+    }
 
 
 def eqx_set(ctrl, **fields):
@@ -168,15 +201,21 @@ def eqx_set(ctrl, **fields):
     import jax.numpy as jnp
 
     names = list(fields)
-    return eqx.tree_at(lambda c: [getattr(c, n) for n in names], ctrl,
-                       [jnp.asarray(fields[n]) for n in names])  # fmt: skip
+    return eqx.tree_at(
+        lambda c: [getattr(c, n) for n in names], ctrl, [jnp.asarray(fields[n]) for n in names]
+    )
 
 
 def gains(ctrl) -> dict:
     import numpy as np
 
-    return {"lam": np.asarray(ctrl.lam), "K": np.asarray(ctrl.K), "phi": np.asarray(ctrl.phi),
-            "surface": ctrl.surface, "switching": ctrl.switching}  # fmt: skip
+    return {
+        "lam": np.asarray(ctrl.lam),
+        "K": np.asarray(ctrl.K),
+        "phi": np.asarray(ctrl.phi),
+        "surface": ctrl.surface,
+        "switching": ctrl.switching,
+    }
 
 
 def results_markdown(out: dict) -> str:
@@ -188,18 +227,28 @@ def results_markdown(out: dict) -> str:
             return "failed"
         return f"{x:.3g} %" if kind == "overshoot_pct" else f"{x:.3g}"
 
-    lines = ["# Reproduction of Piltan & Tayebi Haghighi (2012), figures 3-8", "",
-             "| metric | condition | SMC (gdsmc) | GD-SMC (gdsmc) | SMC (paper) | GD-SMC (paper) |",
-             "|---|---|---|---|---|---|"]  # fmt: skip
-    for key, label in (("rms_error", "RMS error [m, rad]"), ("overshoot_pct", "overshoot"),
-                       ("settling_time", "settling time [s]"), ("control_rms", "RMS force [N]"),
-                       ("chattering", "chattering [N/s]"), ("cost", "cost J")):  # fmt: skip
+    lines = [
+        "# Reproduction of Piltan & Tayebi Haghighi (2012), figures 3-8",
+        "",
+        "| metric | condition | SMC (gdsmc) | GD-SMC (gdsmc) | SMC (paper) | GD-SMC (paper) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for key, label in (
+        ("rms_error", "RMS error [m, rad]"),
+        ("overshoot_pct", "overshoot"),
+        ("settling_time", "settling time [s]"),
+        ("control_rms", "RMS force [N]"),
+        ("chattering", "chattering [N/s]"),
+        ("cost", "cost J"),
+    ):
         for cond in CONDITIONS:
             paper = PAPER.get(key, {}).get(cond, {})
             p_smc = fmt(paper["smc"], key) if "smc" in paper else "—"
             p_gd = fmt(paper["gdsmc"], key) if "gdsmc" in paper else "—"
-            lines.append(f"| {label} | {cond} | {fmt(r['smc'][cond][key], key)} | "
-                         f"{fmt(r['gdsmc'][cond][key], key)} | {p_smc} | {p_gd} |")  # fmt: skip
+            lines.append(
+                f"| {label} | {cond} | {fmt(r['smc'][cond][key], key)} | "
+                f"{fmt(r['gdsmc'][cond][key], key)} | {p_smc} | {p_gd} |"
+            )
     tr = out["tune"]
     j0, j1 = tr.initial_cost, tr.best_cost
     lines += ["", "## What agrees and what cannot", ""]
@@ -226,8 +275,10 @@ def results_markdown(out: dict) -> str:
     smc_u, gd_u = r["smc"]["uncertain"], r["gdsmc"]["uncertain"]
     verdict = []
     for name, row in (("SMC", smc_u), ("GD-SMC", gd_u)):
-        verdict.append(f"{name} {'stays stable' if row['ok'] else 'FAILS'}"
-                       + (f" (RMS error {row['rms_error']:.3g})" if row["ok"] else ""))  # fmt: skip
+        verdict.append(
+            f"{name} {'stays stable' if row['ok'] else 'FAILS'}"
+            + (f" (RMS error {row['rms_error']:.3g})" if row["ok"] else "")
+        )
     lines.append(
         "- On the partly uncertain arm (plant m, I, k, c perturbed, controller on the nominal "
         f"model): {'; '.join(verdict)}. Tuning on the certain arm alone carries no robustness "
@@ -239,8 +290,10 @@ def results_markdown(out: dict) -> str:
 
 def summary_table(out: dict) -> str:
     r = out["results"]
-    head = f"{'':>10} {'condition':>10} {'RMS err':>10} {'overshoot%':>10} {'settle s':>9} " \
-           f"{'F rms N':>9} {'cost':>10}"  # fmt: skip
+    head = (
+        f"{'':>10} {'condition':>10} {'RMS err':>10} {'overshoot%':>10} {'settle s':>9} "
+        f"{'F rms N':>9} {'cost':>10}"
+    )
     rows = [head, "-" * len(head)]
     for name in CONTROLLERS:
         for cond in CONDITIONS:
@@ -248,8 +301,10 @@ def summary_table(out: dict) -> str:
             if not x["ok"]:
                 rows.append(f"{name:>10} {cond:>10}   FAILED (solve did not complete)")
                 continue
-            rows.append(f"{name:>10} {cond:>10} {x['rms_error']:10.3g} {x['overshoot_pct']:10.3g} "
-                        f"{x['settling_time']:9.3g} {x['control_rms']:9.3g} {x['cost']:10.4g}")  # fmt: skip
+            rows.append(
+                f"{name:>10} {cond:>10} {x['rms_error']:10.3g} {x['overshoot_pct']:10.3g} "
+                f"{x['settling_time']:9.3g} {x['control_rms']:9.3g} {x['cost']:10.4g}"
+            )
     return "\n".join(rows)
 
 
@@ -277,8 +332,12 @@ def main(argv: list[str] | None = None) -> dict:
             "controllers": {"smc": gains(out["smc"]), "gdsmc": gains(out["gd"])},
             "results": out["results"],
             "paper": PAPER,
-            "tuning": {"history": tune.history, "message": tune.message,
-                       "initial_cost": tune.initial_cost, "best_cost": tune.best_cost},  # fmt: skip
+            "tuning": {
+                "history": tune.history,
+                "message": tune.message,
+                "initial_cost": tune.initial_cost,
+                "best_cost": tune.best_cost,
+            },
         }
         run_dir.write_json("config.json", {"config": cfg, "versions": common.versions()})
         run_dir.write_json("metrics.json", metrics)

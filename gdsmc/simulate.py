@@ -209,8 +209,8 @@ def simulate(
       step).
     - `solver`: a diffrax solver (adaptive, with a PID step-size controller at `rtol`,
       `atol`, and steps clipped to land on the disturbance's and reference's jump times)
-      or `FixedStep(dt)`. Default `default_solver(noisy)`: `Kvaerno3`, or `Tsit5` when a disturbance or
-      measurement noise is present.
+      or `FixedStep(dt)`. Default `default_solver(noisy)`: `Kvaerno3`, or `Tsit5` when
+      a disturbance or measurement noise is present.
     - `max_steps`: the adaptive solver's step budget.
     - `divergence`: the run is stopped, and fails, when |q| or |q̇| exceeds this.
     - `adjoint`: how to differentiate the solve; default diffrax's

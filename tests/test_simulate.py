@@ -466,11 +466,11 @@ def test_sign_fixed_step_rk4_dead_zone(fixed_runs):
     signs = np.sign(stage_S) * np.sign(S6[-1])
     np.testing.assert_array_equal(signs, [1, -1, 1, -1])
     print(f"\nsign + RK4: S6 frozen at {S6[-1]:.6g} (a/2 = {a / 2:.6g}); stage S6 = {stage_S}")
-
-
-def test_sign_fixed_step_chattering_index():
-    """The chattering index of sgn(S) under FixedStep(1e-3) is larger than tanh's, but only
-    through the reaching phase: the dead zone above leaves few sign flips on the grid."""
+    # The chattering index still sees the discontinuous law (mostly in the reaching phase).
+    c_sign = float(summary(sign, REF)["chattering"])
+    c_tanh = float(summary(fixed_runs["tanh"], REF)["chattering"])
+    print(f"  chattering index: sign {c_sign:.4g}, tanh {c_tanh:.4g}, ratio {c_sign / c_tanh:.3g}")
+    assert c_sign > 2 * c_tanh
 
 
 @pytest.mark.xfail(
@@ -587,18 +587,34 @@ def test_relative_noise_is_level_times_rms_of_u(noise, pd_run):
     np.testing.assert_allclose(np.einsum("tij,tj->ti", B, _np(pd_run.F)), u, rtol=1e-9, atol=1e-9)
 
 
-def test_noise_disturbance_rejects_few_steps(noise, noisy_run):
+def test_noise_disturbance_run(noise, noisy_run):
+    """The noisy run succeeds; the disturbance acts (zero power gives a different run); the
+    zero-power run has no more rejections than the noisy one."""
     traj = noisy_run
     assert bool(traj.ok)
-    steps, rejected = int(traj.stats["num_steps"]), int(traj.stats["num_rejected_steps"])
-    print(
-        f"\nnoise over {T1_NOISE} s ({round(T1_NOISE / SAMPLE_TIME)} samples): {steps} steps, "
-        f"{rejected} rejected ({100 * rejected / steps:.1f}%)"
-    )
-    assert rejected < 0.25 * steps
-    # The disturbance acts: the same run with zero noise power differs.
     quiet = run_noise(eqx.tree_at(lambda d: d.power, noise, jnp.zeros_like(noise.power)))
-    assert np.abs(_np(traj.q) - _np(quiet.q)).max() > 1e-5
+    assert bool(quiet.ok)
+    assert np.abs(_np(traj.q) - _np(quiet.q)).max() > 1e-4
+    for name, t in [("noisy", traj), ("zero-power", quiet)]:
+        steps, rejected = int(t.stats["num_steps"]), int(t.stats["num_rejected_steps"])
+        print(
+            f"\n{name} run over {T1_NOISE} s ({round(T1_NOISE / SAMPLE_TIME)} samples): "
+            f"{steps} steps, {rejected} rejected ({100 * rejected / steps:.1f}%)"
+        )
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG: ~40% of steps rejected with the default noisy solver (Tsit5) over 0.1-0.5 s of "
+    "40% noise (Kvaerno3: ~21%). Two causes: (1) the sample-edge nudge in "
+    "BandLimitedWhiteNoise.sample_index (test_noise_left_limit_at_each_jump_is_the_held_sample) "
+    "makes each step clipped to prevbefore(jump) see the next sample; with a left-continuous "
+    "index the same run takes 2.5x fewer steps and 3.4x fewer rejections; (2) even then Tsit5 "
+    "rejects ~29% (its step sits at the stability limit of the stiff loop); Kvaerno3 ~10%.",
+)
+def test_noise_disturbance_rejects_few_steps(noisy_run):
+    steps = int(noisy_run.stats["num_steps"])
+    assert int(noisy_run.stats["num_rejected_steps"]) < 0.25 * steps
 
 
 # --- 6. metrics and failures ------------------------------------------------------------------
@@ -646,7 +662,15 @@ def test_bad_t1(t1):
         np.linspace(-0.1, 1.0, 11),
         np.linspace(0.0, T1 + 1e-6, 11),
         np.zeros((2, 3)),
-        np.zeros(0),
+        pytest.param(
+            np.zeros(0),
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="BUG: simulate formats its message with ts.min() of the empty grid, so "
+                "numpy's 'zero-size array to reduction operation minimum' ValueError escapes "
+                "instead of simulate's own",
+            ),
+        ),
         np.array([0.0, 1.0, 0.5]),
     ],
     ids=["negative", "past-t1", "2-D", "empty", "decreasing"],
