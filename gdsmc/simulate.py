@@ -51,9 +51,23 @@ class RK4(diffrax.AbstractERK):
         return 4
 
 
+class _HeldRK4(RK4):
+    """RK4 with the control sampled at the start of each step and held over it."""
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        held = args.law(t0, y0)[0]  # args is the ClosedLoop
+        return super().step(terms, t0, t1, y0, held, solver_state, made_jump)
+
+
 class FixedStep(eqx.Module):
-    """Fixed-step classical RK4 with step `dt` (seconds), like Simulink's ode4: what the
-    discontinuous "sign" law needs, since adaptive steps cannot resolve chattering."""
+    """Fixed-step classical RK4 with step `dt` (seconds), like Simulink's ode4, with the
+    controller sampled at each step and its output held over the step (a digital
+    controller at 1/dt Hz, zero-order hold).
+
+    This is what the discontinuous "sign" law needs: adaptive steps cannot resolve
+    chattering, and evaluating sgn(S) inside the RK4 stages lets opposite-signed stages
+    cancel, which hides it. Sample-and-hold makes the chattering physical: the sign law
+    switches at most once per step, as on a real controller."""
 
     dt: float = eqx.field(static=True)
 
@@ -107,6 +121,8 @@ class ClosedLoop(eqx.Module):
     def __call__(self, t, y, args):
         q, qd, _ = y
         F, _, _, e = self.law(t, y)
+        if isinstance(args, jax.Array):  # _HeldRK4 passes the held control
+            F = args
         Q = self.plant.input_matrix(q) @ F
         if self.disturbance is not None:
             Q = Q + self.disturbance(t)
@@ -129,11 +145,11 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
     if isinstance(loop.measurement, BandLimitedWhiteNoise):
         jumps = sorted(set(jumps) | set(loop.measurement.jump_ts(t1).tolist()))
     if isinstance(solver, FixedStep):
-        ode_solver, dt0 = RK4(), solver.dt
+        ode_solver, dt0, args = _HeldRK4(), solver.dt, loop
         controller = diffrax.ConstantStepSize()
         max_steps = int(np.ceil(t1 / solver.dt)) + 1
     else:
-        ode_solver, dt0 = solver, None
+        ode_solver, dt0, args = solver, None, None
         controller = diffrax.PIDController(rtol=rtol, atol=atol)
         if jumps:
             jump_ts = jnp.asarray(jumps, dtype=ts.dtype)
@@ -145,6 +161,7 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
         t1,
         dt0,
         y0,
+        args,
         saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=controller,
         adjoint=adjoint,
