@@ -16,7 +16,8 @@ values of `ts` are array data and recompile nothing:
   3rd-order implicit default solver would need 1e5+ steps at that tolerance; at 1e-10 the
   step needed for accuracy is below Tsit5's stability limit, so the explicit method is both
   cheap and right);
-- `FixedStep(1e-3)` RK4 with "sign" and with "tanh", t1 = 0.5 s;
+- `FixedStep(1e-3)` (RK4, control held over each step) with "sign" and with "tanh",
+  t1 = 0.5 s;
 - the default solver with band-limited noise, t1 = 0.1 s, and its jit+vmap batch;
 - Tsit5 with max_steps = 50 (the failure test);
 - the reverse-mode gradient of the `_tight` run.
@@ -329,7 +330,9 @@ class HandArm:
             for mi, J, a in zip(m, hand_jacobians(q), hand_velocity_products(q, qd), strict=True)
         )
         e1, e2 = self._ext(qd)
-        damping = np.concatenate([c[:, 0] * e1 + c[:, 1] * e2, 0.5 * l * (c[:, 0] * e1 - c[:, 1] * e2)])
+        damping = np.concatenate(
+            [c[:, 0] * e1 + c[:, 1] * e2, 0.5 * l * (c[:, 0] * e1 - c[:, 1] * e2)]
+        )
         x1, x2 = self._ext(q)
         x1, x2 = x1 - self.s0, x2 - self.s0
         sp, st = k[:, 0] * x1 + k[:, 1] * x2, 0.5 * l * (k[:, 0] * x1 - k[:, 1] * x2)
@@ -391,18 +394,24 @@ def test_matches_independent_scipy_integration(tight_perturbed):
     rhs = hand_closed_loop(HandArm(PLANT.params), HandArm(ARM.params), LAM, K, PHI, QF)
     y0 = np.concatenate([Q0, np.zeros(12)])
     start = time.perf_counter()
-    sol = solve_ivp(rhs, (0.0, T1_TIGHT), y0, method="LSODA", t_eval=TS_TIGHT, rtol=1e-10, atol=1e-12)
+    sol = solve_ivp(
+        rhs, (0.0, T1_TIGHT), y0, method="LSODA", t_eval=TS_TIGHT, rtol=1e-10, atol=1e-12
+    )
     print(f"\nscipy LSODA: {time.perf_counter() - start:.1f} s, {sol.nfev} evaluations")
     assert sol.success
     ys = sol.y.T
-    for name, got, want in [("q", traj.q, ys[:, :6]), ("qd", traj.qd, ys[:, 6:12]), ("z", traj.z, ys[:, 12:])]:
+    for name, got, want in [
+        ("q", traj.q, ys[:, :6]),
+        ("qd", traj.qd, ys[:, 6:12]),
+        ("z", traj.z, ys[:, 12:]),
+    ]:
         err = np.abs(_np(got) - want).max()
         print(f"  max |{name}_gdsmc - {name}_scipy| = {err:.2e}")
         np.testing.assert_allclose(_np(got), want, rtol=0, atol=1e-6, err_msg=name)
     assert np.abs(ys[:, 6:12]).max() > 0.1  # the arm really moves
 
 
-# --- 4. chattering of the sign law ---------------------------------------------------------------
+# --- 4. FixedStep: a sampled-data controller; chattering of the sign law ------------------------
 
 
 @pytest.fixture(scope="module")
@@ -415,80 +424,84 @@ def _flips(S):
     return np.sum(np.diff(np.sign(_np(S)), axis=0) != 0, axis=0)
 
 
-def test_tanh_fixed_step_is_the_smooth_solution(fixed_runs):
-    """Fixed-step RK4 at 1 ms with tanh(S/φ): F is the converged (rtol 1e-10) solution,
-    sampled every 5 ms, to 0.1% of its peak: no chattering, numerical or otherwise."""
-    tanh = fixed_runs["tanh"]
-    assert bool(tanh.ok)
-    ref = run_tight(ARM, smc())
-    common = np.arange(0, 501, 5)  # the 5 ms multiples of the 1 ms grid
-    np.testing.assert_allclose(_np(tanh.ts)[common], _np(ref.ts)[:101], rtol=0, atol=1e-12)
-    F_ref = _np(ref.F)[:101]
-    np.testing.assert_allclose(_np(tanh.F)[common], F_ref, rtol=0, atol=1e-3 * np.abs(F_ref).max())
-    assert np.abs(_np(tanh.S)[-100:]).max() < 1e-3  # and it is on the surface
+@pytest.mark.parametrize("switching", ["sign", "tanh"])
+def test_fixed_step_holds_the_control_over_each_step(fixed_runs, switching):
+    """FixedStep is a digital controller: F is sampled at the start of each step and held
+    (zero-order hold). One saved step equals an independent scipy integration of the
+    hand-written plant (numpy, PAPER.md §1) under the constant saved force F_k, over
+    [t_k, t_k + dt]. (With "sign" the force flips every step: the test is decisive.)"""
+    traj = fixed_runs[switching]
+    plant = HandArm(ARM.params)
+    ts, q, qd, F = (_np(x) for x in (traj.ts, traj.q, traj.qd, traj.F))
+
+    def rhs(t, y, Fk):
+        x, v = y[:6], y[6:]
+        return np.concatenate(
+            [
+                v,
+                np.linalg.solve(
+                    plant.mass_matrix(x), plant.input_matrix(x) @ Fk - plant.bias(x, v)
+                ),
+            ]
+        )
+
+    for k in (3, 150, 400):
+        y0 = np.concatenate([q[k], qd[k]])
+        sol = solve_ivp(
+            rhs, (ts[k], ts[k + 1]), y0, args=(F[k],), method="DOP853", rtol=1e-12, atol=1e-14
+        )
+        y1 = sol.y[:, -1]
+        scale = np.abs(y1 - y0).max()
+        np.testing.assert_allclose(
+            np.concatenate([q[k + 1], qd[k + 1]]),
+            y1,
+            rtol=0,
+            atol=1e-6 * scale,
+            err_msg=f"step {k}",
+        )
 
 
-def test_sign_fixed_step_rk4_dead_zone(fixed_runs):
-    """What sgn(S) does under FixedStep's RK4, checked against the RK4 map by hand.
-
-    θ3 is exactly decoupled (mass 3 does not depend on θ3: row 6 of D is I3 e6), so on the
-    perfect model its surface obeys Ṡ6 = -a/dt sgn(S6), a = K6 dt / I3. For 0 < S6 < a/2 the
-    four RK4 stages see S6 > 0, < 0, > 0, < 0 and the weights 1/6, 1/3, 1/3, 1/6 cancel: every
-    such S6 is a fixed point. The saved S6 therefore freezes at a nonzero value inside
-    (-a/2, a/2) instead of flipping sign every step, and the force applied inside each step
-    alternates between ±K at the stages while the force saved at the samples stays put.
-    """
-    sign = fixed_runs["sign"]
-    assert bool(sign.ok)
-    D = _np(_mass_matrices(ARM, sign.q[-1:]))[0]
-    I3 = float(ARM.params.I[2])
-    np.testing.assert_allclose(D[5], I3 * np.eye(6)[5], rtol=0, atol=1e-15)
-    a = K[5] * DT_FIXED / I3
-    S6 = _np(sign.S)[-100:, 5]
-    assert np.ptp(S6) < 1e-12 * a  # frozen
-    assert 0 < abs(S6[-1]) < a / 2
-    # The four stages of the next RK4 step, from the last saved state, by hand.
-    ctrl = smc(switching="sign")
-    loop = gdsmc.ClosedLoop(ARM, ctrl, REF, ARM)
-    t, y = float(sign.ts[-1]), (sign.q[-1], sign.qd[-1], sign.z[-1])
-    h = DT_FIXED
-
-    def shift(c, k):
-        return jax.tree_util.tree_map(lambda a_, b: a_ + c * b, y, k)
-
-    k1 = loop(t, y, None)
-    y2 = shift(h / 2, k1)
-    k2 = loop(t + h / 2, y2, None)
-    y3 = shift(h / 2, k2)
-    k3 = loop(t + h / 2, y3, None)
-    y4 = shift(h, k3)
-    stage_S = [_np(loop.law(tt, yy)[2])[5] for tt, yy in [(t, y), (t + h / 2, y2), (t + h / 2, y3), (t + h, y4)]]
-    signs = np.sign(stage_S) * np.sign(S6[-1])
-    np.testing.assert_array_equal(signs, [1, -1, 1, -1])
-    print(f"\nsign + RK4: S6 frozen at {S6[-1]:.6g} (a/2 = {a / 2:.6g}); stage S6 = {stage_S}")
-    # The chattering index still sees the discontinuous law (mostly in the reaching phase).
-    c_sign = float(summary(sign, REF)["chattering"])
-    c_tanh = float(summary(fixed_runs["tanh"], REF)["chattering"])
-    print(f"  chattering index: sign {c_sign:.4g}, tanh {c_tanh:.4g}, ratio {c_sign / c_tanh:.3g}")
-    assert c_sign > 2 * c_tanh
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG (design): FixedStep integrates the sign law with RK4, whose 4 stages cancel for "
-    "0 < |S_i| < K_i dt/(2 D_ii) (test_sign_fixed_step_rk4_dead_zone): the surface freezes "
-    "instead of chattering and the force saved at the samples is smooth, so summary()['chattering'] "
-    "is only ~8x tanh's (reaching phase), not >10x; the docstrings' 'use it with FixedStep to see "
-    "chattering' does not hold. A zero-order hold of F over each step (a digital controller), "
-    "or explicit Euler (ode1), would show it.",
-)
 def test_sign_chatters_far_above_tanh(fixed_runs):
+    """With sgn(S) sampled at 1 kHz the force switches between ±K every step once on the
+    surface: S flips sign nearly every sample and the chattering index (mean |ΔF/Δt|) is
+    far (> 10x) above tanh's on the same grid."""
     sign, tanh = fixed_runs["sign"], fixed_runs["tanh"]
+    assert bool(sign.ok) and bool(tanh.ok)
     c_sign = float(summary(sign, REF)["chattering"])
     c_tanh = float(summary(tanh, REF)["chattering"])
+    steps = sign.ts.size - 1
     print(f"\nchattering index: sign {c_sign:.4g}, tanh {c_tanh:.4g}, ratio {c_sign / c_tanh:.3g}")
-    print(f"  sign flips of S on the grid: sign {_flips(sign.S)}, tanh {_flips(tanh.S)}")
+    print(f"  sign flips of S in {steps} steps: sign {_flips(sign.S)}, tanh {_flips(tanh.S)}")
     assert c_sign > 10 * c_tanh
+    assert np.all(_flips(sign.S) > 0.5 * steps)
+
+
+def test_tanh_fixed_step_follows_the_continuous_law(fixed_runs):
+    """tanh(S/φ) sampled at 1 kHz stays close to the continuous closed loop (rtol 1e-10
+    solve, sampled every 5 ms), from 10 ms on, within 5% of peak F.
+
+    The zero-order hold is a first-order approximation of the continuous law, and with the
+    working gains it is at its limit on θ3: θ3 is decoupled (row 6 of D is I3 e6), its
+    boundary-layer loop has bandwidth K6/(φ I3) = 2000/s, and the sampled loop's pole is
+    1 - dt K6/(φ I3) = -1, marginal. So tanh's S6 rings (alternates sign for a while) before
+    settling, and F is off by ~2% of its peak; still no chattering in the sense of the sign
+    law (see the index above)."""
+    tanh = fixed_runs["tanh"]
+    assert bool(tanh.ok)
+    I3 = float(ARM.params.I[2])
+    D = _np(_mass_matrices(ARM, tanh.q[-1:]))[0]
+    np.testing.assert_allclose(D[5], I3 * np.eye(6)[5], rtol=0, atol=1e-15)
+    pole = 1 - DT_FIXED * K[5] / (PHI * I3)
+    ref = run_tight(ARM, smc())
+    common = np.arange(0, 501, 5)[2:]  # the 5 ms multiples of the 1 ms grid, from 10 ms
+    np.testing.assert_allclose(_np(tanh.ts)[common], _np(ref.ts)[2:101], rtol=0, atol=1e-12)
+    F_ref = _np(ref.F)[2:101]
+    err = np.abs(_np(tanh.F)[common] - F_ref).max() / np.abs(F_ref).max()
+    print(
+        f"\ntanh at 1 kHz: θ3 sampled pole {pole:.3g}; max |F - F_continuous| / max|F| = {err:.3g}"
+    )
+    assert err < 0.05
+    assert np.abs(_np(tanh.S)[-100:]).max() < 1e-3  # on the surface by the end
 
 
 # --- 5. band-limited white noise ----------------------------------------------------------------
@@ -739,6 +752,7 @@ def test_grad_wrt_gains_matches_central_difference():
 
         fd = float(loss(shifted(h)) - loss(shifted(-h))) / (2 * h)
         ad = float(getattr(grad, name)[index])
-        print(f"\nd mean(e²)/d {name}[{index}]: AD {ad:.10g}, FD {fd:.10g}, rel {abs(ad - fd) / abs(fd):.1e}")
+        rel = abs(ad - fd) / abs(fd)
+        print(f"\nd mean(e²)/d {name}[{index}]: AD {ad:.10g}, FD {fd:.10g}, rel {rel:.1e}")
         assert abs(ad) > 0
         np.testing.assert_allclose(ad, fd, rtol=1e-4, err_msg=f"{name}[{index}]")

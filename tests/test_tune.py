@@ -347,7 +347,7 @@ class NaNAboveLam(eqx.Module):
 
 def test_nan_steps_are_rejected_then_tuning_stops():
     """Sign-SGD moves every log-gain by exactly ±0.4 × step scale. From λ = 1 (the gradient
-    raises λ), with NaN above λ = e^0.3 and max_retries = 1:
+    raises most λ), with NaN above λ = e^0.3 and max_retries = 1:
     iteration 1: scale 1 (λ = e^0.4) NaN, rejected; scale 1/2 (λ = e^0.2) accepted;
     iteration 2: scale 1 (e^0.6) and 1/2 (e^0.4) both NaN: tuning stops with a warning and
     returns the best controller so far."""
@@ -368,8 +368,9 @@ def test_nan_steps_are_rejected_then_tuning_stops():
     h = r.history
     np.testing.assert_array_equal(h["step_scale"], [1.0, 0.5])
     assert np.all(np.isfinite(h["cost"])) and h["cost"][1] < h["cost"][0]
-    # The accepted half step: every log λ moved by 0.2 (upwards, by the gradient's sign).
-    np.testing.assert_allclose(np.log(h["lam"][1]), np.full(6, 0.2), rtol=1e-12)
+    # The accepted half step: every log λ moved by ±0.2, the largest up.
+    np.testing.assert_allclose(np.abs(np.log(h["lam"][1])), np.full(6, 0.2), rtol=1e-12)
+    np.testing.assert_allclose(np.log(h["lam"][1]).max(), 0.2, rtol=1e-12)
     for ctrl in (r.controller, r.best):
         assert np.all(np.isfinite(ctrl.lam)) and np.all(np.isfinite(ctrl.K))
         assert np.all(ctrl.lam < np.exp(0.3))

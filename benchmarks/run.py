@@ -1,0 +1,238 @@
+"""gdsmc against scipy and finite differences, side by side in one process.
+
+    python benchmarks/run.py [--quick] [--json PATH]
+
+Every gdsmc number is the median of repeated runs after a warm-up call (compilation is
+timed separately); ratio = baseline_s / gdsmc_s (> 1: gdsmc is faster).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import statistics
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import diffrax  # noqa: E402
+import equinox as eqx  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy  # noqa: E402
+from scipy.integrate import solve_ivp  # noqa: E402
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+import numpy_arm  # noqa: E402
+
+import gdsmc  # noqa: E402
+
+T1 = 10.0
+LAM = np.full(6, 5.0)
+K = np.array([50.0, 50, 50, 1, 1, 1])  # the trial-and-error gains of experiments/
+PHI = 0.2
+RTOL, ATOL = 1e-6, 1e-8
+
+
+def timed(fn, repeats):
+    """(compile-or-first-call seconds, median of `repeats` further calls, last result)."""
+    t = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    first = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+    return first, statistics.median(times), out
+
+
+def record(name, gdsmc_s, baseline, baseline_s, n=1, notes=""):
+    return {
+        "name": name,
+        "gdsmc_s": gdsmc_s,
+        "baseline": baseline,
+        "baseline_s": baseline_s,
+        "ratio": baseline_s / gdsmc_s,
+        "n": n,
+        "notes": notes,
+    }
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats, skip RK45 FD")
+    parser.add_argument("--json", type=pathlib.Path, help="write the records here")
+    args = parser.parse_args(argv)
+    reps = 5
+
+    arm = gdsmc.ContinuumArm()
+    ref = gdsmc.default_step(arm)
+    ctrl = gdsmc.SlidingModeController(jnp.asarray(LAM), jnp.asarray(K), PHI)
+    noise = gdsmc.relative_noise(arm, ctrl, ref, T1, key=jax.random.key(1))
+    hand = numpy_arm.HandArm(arm.params)
+    q0, qf = np.asarray(ref.q0), np.asarray(ref.qf)
+    y0 = np.concatenate([q0, np.zeros(12)])
+    records = []
+
+    # forward, with and without noise
+    for name, dist in (("forward", None), ("forward_disturbed", noise)):
+        compile_s, g_s, tr = timed(
+            lambda d=dist: gdsmc.simulate(arm, ctrl, ref, T1, disturbance=d), reps
+        )
+        steps = int(tr.stats["num_steps"])
+        rejected = int(tr.stats["num_rejected_steps"])
+        solver = type(gdsmc.default_solver(dist is not None)).__name__
+        np_noise = None
+        if dist is not None:
+            np_noise = lambda t, d=dist: np.asarray(d(t))  # noqa: E731
+        rhs = numpy_arm.hand_closed_loop(hand, hand, LAM, K, PHI, qf, np_noise)
+        methods = ("LSODA",) if (dist is not None and args.quick) else ("RK45", "LSODA")
+        for method in methods:
+            t = time.perf_counter()
+            sol = solve_ivp(
+                rhs, (0, T1), y0, method=method, rtol=RTOL, atol=ATOL, t_eval=np.asarray(tr.ts)
+            )
+            s_s = time.perf_counter() - t
+            err = float(np.abs(sol.y[:6].T - np.asarray(tr.q)).max()) if sol.success else np.nan
+            records.append(
+                record(
+                    name,
+                    g_s,
+                    f"scipy-{method}",
+                    s_s,
+                    notes=f"gdsmc {solver}: {steps} steps ({rejected} rejected), compile "
+                    f"{compile_s:.1f} s; scipy: {sol.nfev} RHS calls, "
+                    f"success={sol.success}, max |q diff| {err:.1e}",
+                )
+            )
+            print(records[-1], flush=True)
+
+    # gradient of the cost w.r.t. the 12 gains
+    cost = gdsmc.TrackingCost()
+
+    def loss(lam, Kg, adjoint):
+        c = eqx.tree_at(lambda c: (c.lam, c.K), ctrl, (lam, Kg))
+        return cost(gdsmc.simulate(arm, c, ref, T1, adjoint=adjoint, throw=False), ref)
+
+    fwd = eqx.filter_jit(
+        lambda lam, Kg: jax.jacfwd(lambda p: loss(*p, diffrax.ForwardMode()))((lam, Kg))
+    )
+    rev = eqx.filter_jit(
+        lambda lam, Kg: jax.grad(lambda p: loss(*p, diffrax.RecursiveCheckpointAdjoint()))(
+            (lam, Kg)
+        )
+    )
+    one = eqx.filter_jit(lambda lam, Kg: loss(lam, Kg, diffrax.RecursiveCheckpointAdjoint()))
+    grad_reps = 3 if args.quick else reps
+    c_fwd, s_fwd, _ = timed(lambda: fwd(ctrl.lam, ctrl.K), grad_reps)
+    c_rev, s_rev, _ = timed(lambda: rev(ctrl.lam, ctrl.K), grad_reps)
+    _, s_one, _ = timed(lambda: one(ctrl.lam, ctrl.K), reps)
+    best, best_s = ("forward", s_fwd) if s_fwd <= s_rev else ("reverse", s_rev)
+    other = "reverse" if best == "forward" else "forward"
+    records.append(
+        record(
+            "gradient",
+            best_s,
+            f"{other}-mode",
+            max(s_fwd, s_rev),
+            12,
+            f"forward {s_fwd:.3f} s (compile {c_fwd:.0f} s), reverse {s_rev:.3f} s "
+            f"(compile {c_rev:.0f} s)",
+        )
+    )
+    records.append(
+        record(
+            "gradient",
+            best_s,
+            "forward-solve",
+            s_one,
+            12,
+            "ratio < 1: what one gradient costs in forward solves",
+        )
+    )
+    records.append(
+        record(
+            "gradient",
+            best_s,
+            "gdsmc-FD",
+            24 * s_one,
+            12,
+            "24 compiled forward solves (central differences), extrapolated "
+            "from the median single solve",
+        )
+    )
+    lsoda = next(r for r in records if r["name"] == "forward" and r["baseline"] == "scipy-LSODA")
+    records.append(
+        record(
+            "gradient",
+            best_s,
+            "scipy-LSODA-FD",
+            24 * lsoda["baseline_s"],
+            12,
+            "24 scipy LSODA solves, extrapolated from the single solve above",
+        )
+    )
+    rk45 = [r for r in records if r["name"] == "forward" and r["baseline"] == "scipy-RK45"]
+    if rk45:
+        records.append(
+            record(
+                "gradient",
+                best_s,
+                "scipy-RK45-FD",
+                24 * rk45[0]["baseline_s"],
+                12,
+                "24 scipy RK45 solves, extrapolated from the single solve above",
+            )
+        )
+    for r in records[-5:]:
+        print(r, flush=True)
+
+    # a whole tuning run, compilation included, against the same iterations with FD
+    steps = 5 if args.quick else 20
+    for mode in ("autodiff", "fd"):
+        t = time.perf_counter()
+        res = gdsmc.tune(arm, ctrl, ref, T1, steps=steps, gradient=mode, progress=False)
+        dt = time.perf_counter() - t
+        if mode == "autodiff":
+            ad_s, ad_cost = dt, res.best_cost
+        else:
+            records.append(
+                record(
+                    "tune",
+                    ad_s,
+                    "gdsmc-FD",
+                    dt,
+                    steps,
+                    f"{steps} iterations incl. compilation; final cost "
+                    f"autodiff {ad_cost:.5g}, FD {res.best_cost:.5g}",
+                )
+            )
+    print(records[-1], flush=True)
+
+    print(f"\n{'record':<18} {'baseline':<16} {'gdsmc s':>9} {'baseline s':>11} {'ratio':>8}")
+    for r in records:
+        print(
+            f"{r['name']:<18} {r['baseline']:<16} {r['gdsmc_s']:9.4f} {r['baseline_s']:11.4f} "
+            f"{r['ratio']:8.2f}"
+        )
+    if args.json:
+        machine = {
+            "cpu": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(),
+            "python": platform.python_version(),
+            "jax": jax.__version__,
+            "diffrax": diffrax.__version__,
+            "numpy": np.__version__,
+            "scipy": scipy.__version__,
+        }
+        args.json.write_text(json.dumps({"machine": machine, "records": records}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
