@@ -89,8 +89,13 @@ def main(argv=None):
         rejected = int(tr.stats["num_rejected_steps"])
         solver = type(gdsmc.default_solver(dist is not None)).__name__
         np_noise = None
-        if dist is not None:
-            np_noise = lambda t, d=dist: np.asarray(d(t))  # noqa: E731
+        if dist is not None:  # a numpy table of the same samples, held per sample time
+            Ts = dist.sample_time
+            table = np.asarray(jax.vmap(dist)(Ts * (np.arange(int(T1 / Ts) + 2) + 0.5)))
+
+            def np_noise(t, table=table, Ts=Ts):
+                return table[int(t / Ts + 1e-9)]
+
         rhs = numpy_arm.hand_closed_loop(hand, hand, LAM, K, PHI, qf, np_noise)
         methods = ("LSODA",) if (dist is not None and args.quick) else ("RK45", "LSODA")
         for method in methods:

@@ -20,6 +20,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .dynamics import solve_input
 from .params import as_float_array, check_values
 
 SURFACES = ("pd", "pid")
@@ -45,7 +46,7 @@ class AbstractController(eqx.Module):
     def __call__(self, model, q, qd, q_d, qd_d, qdd_d, z=None) -> Float[Array, " m"]:
         """Actuator inputs F = B(q)⁻¹ u (B = `model.input_matrix`, square and invertible)."""
         u = self.generalized_force(model, q, qd, q_d, qd_d, qdd_d, z)
-        return jnp.linalg.solve(model.input_matrix(q), u)
+        return solve_input(model, q, u)
 
 
 def _z(z, e):

@@ -1,9 +1,11 @@
 """The three-module continuum arm: Lagrangian dynamics derived by autodiff (PAPER.md §1).
 
 The paper prints D, C and G term by term and its OCR garbles them; here they are derived
-from the energies T, P and the dissipation R with JAX, once, at trace time:
+with JAX, once, at trace time, from the kinematics p_i(q) (eq 1-3), the energies T, P and
+the dissipation R:
 
-    D(q) = ∂²T/∂q̇²,    C(q, q̇) q̇ = Ḋ q̇ - ∂T/∂q,    G(q) = ∂P/∂q,
+    D(q) = ∂²T/∂q̇² = Σ m_i J_iᵀJ_i + I_rot,   C(q, q̇) q̇ = Ḋ q̇ - ∂T/∂q = Σ m_i J_iᵀ J̇_i q̇,
+    G(q) = ∂P/∂q,   J_i = ∂p_i/∂q,
 
 so the equations of motion (eq 13) read D q̈ + C q̇ + ∂R/∂q̇ + G = F_coeff(q) F.
 """
@@ -35,9 +37,34 @@ class Plant(Protocol):
     def input_matrix(self, q: Float[Array, " n"]) -> Float[Array, "n m"]: ...
 
 
+# Up to this many coordinates the SPD solve is an unrolled Cholesky: on a CPU, for a 6x6
+# system, about 2x faster than LAPACK's call overhead, and 5x under vmap (the Jacobian of
+# the closed loop is 18 batched tangents). benchmarks/ measures it.
+_UNROLL_MAX = 8
+
+
+def spd_solve(A: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
+    """x = A⁻¹ b for symmetric positive definite A (a mass matrix)."""
+    n = A.shape[0]
+    if n > _UNROLL_MAX:
+        return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A), b)
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        L[j][j] = jnp.sqrt(A[j, j] - sum(L[j][k] ** 2 for k in range(j)))
+        for i in range(j + 1, n):
+            L[i][j] = (A[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    y = []
+    for i in range(n):
+        y.append((b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+    return jnp.stack(x)
+
+
 def forward_dynamics(plant: Plant, q, qd, Q) -> Float[Array, " n"]:
     """q̈ solving D(q) q̈ + bias(q, q̇) = Q, for generalized forces Q, on any `Plant`."""
-    return jnp.linalg.solve(plant.mass_matrix(q), Q - plant.bias(q, qd))
+    return spd_solve(plant.mass_matrix(q), Q - plant.bias(q, qd))
 
 
 class ContinuumArm(eqx.Module):
@@ -111,9 +138,22 @@ class ContinuumArm(eqx.Module):
 
     # --- the terms of the equations of motion (eq 13) -------------------------------------
 
+    def _rotational_inertia(self, dtype) -> Float[Array, "3 3"]:
+        """The constant matrix of the rotational part of T in θ̇ (eq 4)."""
+        I = self.params.I
+        if self.rotation == "as_printed":  # ½ Σ_i I_i Σ_{j≤i} θ̇_j²
+            return jnp.diag(jnp.stack([I[0] + I[1] + I[2], I[1] + I[2], I[2]])).astype(dtype)
+        # ½ Σ_i I_i (Σ_{j≤i} θ̇_j)²: entry (a, b) collects I_i for i ≥ max(a, b)
+        tail = jnp.cumsum(I[::-1])[::-1]
+        idx = jnp.arange(3)
+        return tail[jnp.maximum(idx[:, None], idx[None, :])].astype(dtype)
+
     def mass_matrix(self, q: Float[Array, "6"]) -> Float[Array, "6 6"]:
-        """D(q) = ∂²T/∂q̇² (T is quadratic in q̇, so this is exact)."""
-        return jax.hessian(lambda qd: self.kinetic_energy(q, qd))(jnp.zeros_like(q))
+        """D(q) = ∂²T/∂q̇² = Σ_i m_i J_iᵀ J_i + the rotational block, J_i = ∂p_i/∂q by
+        autodiff of the kinematics (eq 1-4)."""
+        J = jax.jacfwd(self.positions)(q)  # (3 masses, 2 components, 6)
+        D = jnp.einsum("i,iak,ial->kl", self.params.m, J, J)
+        return D.at[3:, 3:].add(self._rotational_inertia(D.dtype))
 
     def coriolis_matrix(self, q: Float[Array, "6"], qd: Float[Array, "6"]) -> Float[Array, "6 6"]:
         """C(q, q̇) in Christoffel form, C_kj = Σ_i Γ_kji q̇_i, so that Ḋ - 2C is
@@ -136,12 +176,19 @@ class ContinuumArm(eqx.Module):
     def bias(self, q: Float[Array, "6"], qd: Float[Array, "6"]) -> Float[Array, "6"]:
         """C(q, q̇) q̇ + ∂R/∂q̇ + ∂P/∂q: all of eq 13 but D q̈ and the input.
 
-        C q̇ is formed as Ḋ q̇ - ∂T/∂q (one JVP and one gradient), not from the
-        Christoffel matrix: same vector, a third of the work.
+        For T = ½ Σ m_i |J_i q̇|² + ½ θ̇ᵀ I_rot θ̇ (I_rot constant), Lagrange's velocity
+        products reduce to C q̇ = Σ_i m_i J_iᵀ (J̇_i q̇): J̇_i q̇ is the second derivative of
+        p_i along q̇, one nested JVP. The same vector as Ḋ q̇ - ∂T/∂q (the tests check it
+        against the Christoffel form) at a fraction of the cost.
         """
-        _, D_dot = jax.jvp(self.mass_matrix, (q,), (qd,))
-        dT_dq = jax.grad(self.kinetic_energy, argnums=0)(q, qd)
-        return D_dot @ qd - dT_dq + self.damping_force(qd) + self.potential_gradient(q)
+
+        def velocity(x):
+            return jax.jvp(self.positions, (x,), (qd,))[1]
+
+        J = jax.jacfwd(self.positions)(q)
+        _, Jd_qd = jax.jvp(velocity, (q,), (qd,))
+        coriolis = jnp.einsum("i,iak,ia->k", self.params.m, J, Jd_qd)
+        return coriolis + self.damping_force(qd) + self.potential_gradient(q)
 
     def input_matrix(self, q: Float[Array, "6"]) -> Float[Array, "6 6"]:
         """F_coeff(q), eq 7-12 and 14: generalized forces Q = F_coeff(q) F."""
@@ -161,6 +208,19 @@ class ContinuumArm(eqx.Module):
         ]
         return jnp.stack([jnp.stack(r) for r in rows])
 
+    def actuator_forces(self, q: Float[Array, "6"], u: Float[Array, "6"]) -> Float[Array, "6"]:
+        """F with F_coeff(q) F = u, in closed form: F_coeff is block-triangular in the
+        per-module sums F_1i + F_2i and differences F_1i - F_2i (det = l³ ≠ 0)."""
+        h = 0.5 * self.params.l
+        _, s2, _, t1, t2, _ = q
+        y = s2 * jnp.sin(t2)
+        sum3, diff3 = u[2], u[5] / h
+        sum2, diff2 = u[1] - jnp.cos(t2) * sum3, u[4] / h - diff3
+        sum1 = u[0] - jnp.cos(t1) * sum2 - jnp.cos(t1 + t2) * sum3
+        diff1 = (u[3] - y * sum3) / h - diff2 - diff3
+        sums, diffs = jnp.stack([sum1, sum2, sum3]), jnp.stack([diff1, diff2, diff3])
+        return jnp.stack([sums + diffs, sums - diffs], axis=-1).reshape(6) / 2
+
     def acceleration(self, q: Float[Array, "6"], qd: Float[Array, "6"], F: Float[Array, "6"]):
         """q̈ from D q̈ + bias = F_coeff F (eq 13)."""
         return forward_dynamics(self, q, qd, self.input_matrix(q) @ F)
@@ -179,3 +239,11 @@ class ContinuumArm(eqx.Module):
 
         q0 = jnp.concatenate([p.s0, jnp.zeros_like(p.s0)])
         return jax.lax.fori_loop(0, iters, newton, q0)
+
+
+def solve_input(plant: Plant, q, u) -> Float[Array, " m"]:
+    """Actuator inputs F with B(q) F = u. A `ContinuumArm` inverts its F_coeff in closed
+    form; any other plant (square, invertible B) by an LU solve."""
+    if isinstance(plant, ContinuumArm):
+        return plant.actuator_forces(q, u)
+    return jnp.linalg.solve(plant.input_matrix(q), u)

@@ -21,7 +21,7 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from .controllers import AbstractController
 from .disturbances import BandLimitedWhiteNoise, noise_for_std
-from .dynamics import Plant, forward_dynamics
+from .dynamics import Plant, forward_dynamics, solve_input
 from .params import is_traced
 from .references import AbstractReference
 
@@ -104,7 +104,10 @@ class ClosedLoop(eqx.Module):
     plant: Plant
     controller: AbstractController
     reference: AbstractReference
-    model: Plant
+    # None: the certain case, the controller's model is the plant. Kept None rather than a
+    # second copy so that XLA sees one set of parameters and shares D(q), bias(q, q̇)
+    # between the controller and the plant.
+    model: Plant | None = None
     disturbance: eqx.Module | None = None
     measurement: eqx.Module | None = None
 
@@ -113,9 +116,10 @@ class ClosedLoop(eqx.Module):
         q, qd, z = y
         q_meas = q if self.measurement is None else q + self.measurement(t)
         q_d, qd_d, qdd_d = self.reference(t)
-        c, m = self.controller, self.model
+        c = self.controller
+        m = self.plant if self.model is None else self.model
         u = c.generalized_force(m, q_meas, qd, q_d, qd_d, qdd_d, z)
-        F = jnp.linalg.solve(m.input_matrix(q_meas), u)
+        F = solve_input(m, q_meas, u)
         return F, u, c.sliding_surface(q_meas, qd, q_d, qd_d, z), q_meas - q_d
 
     def __call__(self, t, y, args):
@@ -260,9 +264,7 @@ def simulate(
     dtype = q0.dtype
     ts = jnp.asarray(ts, dtype=dtype)
     y0 = (q0, jnp.zeros_like(q0), jnp.zeros_like(q0))
-    loop = ClosedLoop(
-        plant, controller, reference, plant if model is None else model, disturbance, measurement
-    )
+    loop = ClosedLoop(plant, controller, reference, model, disturbance, measurement)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     traj = _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
     if throw:
