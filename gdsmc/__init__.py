@@ -28,6 +28,8 @@ from .simulate import Trajectory as Trajectory
 from .simulate import default_solver as default_solver
 from .simulate import relative_noise as relative_noise
 from .simulate import simulate as simulate
+from .sweep import SweepResult as SweepResult
+from .sweep import sweep as sweep
 from .tune import TuneResult as TuneResult
 from .tune import tune as tune
 

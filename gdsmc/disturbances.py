@@ -10,10 +10,6 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from .params import as_float_array, check_values
 
-# floor(t/Ts) must give sample k at t = k Ts even when t carries rounding error from the
-# solver's arithmetic; a relative nudge of 1e-9 of a sample is far below any step size.
-_EDGE = 1e-9
-
 
 class BandLimitedWhiteNoise(eqx.Module):
     """Simulink's Band-Limited White Noise block, exactly: per channel, independent
@@ -21,7 +17,9 @@ class BandLimitedWhiteNoise(eqx.Module):
     sqrt(power / sample_time).
 
     Sample k (for t in [k Ts, (k+1) Ts)) is drawn from `fold_in(key, k)`, so `d(t)` needs
-    no stored table and is defined for every t ≥ 0.
+    no stored table and is defined for every t ≥ 0. d is right-continuous: the step
+    controller ends a step just before each jump time and starts the next just after it,
+    and floor(t / Ts) gives each the sample of its own side.
 
     **Arguments:**
     - `power`: the block's "noise power" (PSD height), scalar or (n,).
@@ -48,7 +46,16 @@ class BandLimitedWhiteNoise(eqx.Module):
         return jnp.broadcast_to(jnp.sqrt(self.power / self.sample_time), (self.n,))
 
     def sample_index(self, t):
-        return jnp.floor(t / self.sample_time + _EDGE).astype(jnp.int32)
+        """k with k Ts ≤ t < (k+1) Ts, the products computed exactly as `jump_ts` does.
+
+        floor(t / Ts) alone can be off by one next to a jump (the compiler may turn the
+        division into a multiplication by 1/Ts), so it is corrected against the products.
+        """
+        Ts = self.sample_time
+        k = jnp.floor(t / Ts)
+        k = jnp.where(t < k * Ts, k - 1, k)
+        k = jnp.where(t >= (k + 1) * Ts, k + 1, k)
+        return k.astype(jnp.int32)
 
     def __call__(self, t) -> Float[Array, " n"]:
         """d(t): the sample held at time t."""
@@ -56,8 +63,11 @@ class BandLimitedWhiteNoise(eqx.Module):
         return self.std * jax.random.normal(k, (self.n,), self.std.dtype)
 
     def jump_ts(self, t1: float) -> np.ndarray:
-        """The sample times in (0, t1): where d(t) jumps."""
-        return self.sample_time * np.arange(1, int(np.ceil(t1 / self.sample_time - _EDGE)))
+        """The sample times k Ts in (0, t1): where d(t) jumps (right-continuous: the step
+        that ends just before k Ts sees sample k - 1, the one that starts there sample k)."""
+        k = np.arange(1, int(np.ceil(t1 / self.sample_time)) + 1)
+        t = k * self.sample_time
+        return t[t < t1]
 
 
 def noise_for_std(std, sample_time: float, key: PRNGKeyArray) -> BandLimitedWhiteNoise:

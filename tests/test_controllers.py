@@ -9,6 +9,7 @@ one (controller class, surface, switching, gain shapes) reuse a single compilati
 import math
 
 import equinox as eqx
+import hypothesis
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -213,6 +214,8 @@ def test_smc_law_matches_formula(surface, switching, x, g):
     S, u = smc_reference(r, x, g["lam"], g["K"], g["phi"], surface, switching)
     scale = _scale(r)
     _close(r["S"], S, rtol=1e-12, atol=1e-12 * (1 + np.abs(S).max()))
+    # sgn is discontinuous at 0: where S is zero up to rounding the two sides may differ
+    hypothesis.assume(switching != "sign" or np.all(np.abs(S) > 1e-9 * (1 + np.abs(S).max())))
     _close(r["u"], u, rtol=0, atol=1e-10 * scale)
     # F are actuator forces: F_coeff(q) F = u
     _close(r["B"] @ r["F"], r["u"], rtol=0, atol=1e-10 * scale)

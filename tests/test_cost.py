@@ -154,6 +154,7 @@ def test_cost_is_differentiable_in_trajectory_and_weights():
     # Chatter weight large enough that all three terms matter in the gradient.
     cost = TrackingCost(w_error=1.0, w_effort=1e-3, w_chatter=1e-5)
 
+    @jax.jit
     def f(e, F):
         return cost(eqx.tree_at(lambda tr: (tr.e, tr.F), traj, (e, F)), REF)
 

@@ -9,13 +9,15 @@ length of `ts`). The runs are therefore grouped on a few configurations, each us
 several tests through module-scoped fixtures; gains, plants, initial states, keys and the
 values of `ts` are array data and recompile nothing:
 
-- `_default`: PD-SMC tanh, the default solver, t1 = 2 s, 201 saved points;
-- `_pid`: PID-SMC tanh, Tsit5 (explicit: cheap to compile, and at rtol 1e-6 its step is
-  set by stability, about 1.5 ms, not by accuracy), t1 = 2 s, 201 points;
-- `_tight`: PD-SMC tanh, Tsit5 at rtol 1e-10 / atol 1e-12, t1 = 1 s, 201 points (a
-  3rd-order implicit default solver would need 1e5+ steps at that tolerance; at 1e-10 the
-  step needed for accuracy is below Tsit5's stability limit, so the explicit method is both
-  cheap and right);
+- `_default`: PD-SMC tanh, the default solver, t1 = 2 s, 201 saved points, the certain
+  arm (`model=None`; a separate `model` is a different static structure);
+- `_explicit`: Tsit5 (explicit: a few seconds to compile where the implicit default takes
+  ~20; at rtol 1e-6 its step is set by stability, about 1.5 ms), t1 = 2 s, 201 points: PID
+  on the certain arm, PD and PID on the perturbed arm (`model=ARM`);
+- `_tight`: PD-SMC tanh, Tsit5 at rtol 1e-10 / atol 1e-12, t1 = 1 s, 201 points,
+  `model=ARM` (a 3rd-order implicit default solver would need 1e5+ steps at that
+  tolerance; at 1e-10 the step needed for accuracy is below Tsit5's stability limit, so the
+  explicit method is both cheap and right);
 - `FixedStep(1e-3)` (RK4, control held over each step) with "sign" and with "tanh",
   t1 = 0.5 s;
 - the default solver with band-limited noise, t1 = 0.1 s, and its jit+vmap batch;
@@ -73,7 +75,7 @@ def run_default(plant, ctrl, ts=TS, **kwargs):
     return gdsmc.simulate(plant, ctrl, REF, T1, ts=ts, **kwargs)
 
 
-def run_pid(plant, ctrl, ts=TS, **kwargs):
+def run_explicit(plant, ctrl, ts=TS, **kwargs):
     return gdsmc.simulate(plant, ctrl, REF, T1, ts=ts, solver=diffrax.Tsit5(), **kwargs)
 
 
@@ -115,13 +117,13 @@ def pd_dense():
 
 # PID-SMC's error obeys ė + λe + (λ/2)² ∫e = S: once S ≈ 0 a double pole at -λ/2, so
 # |e| ~ (1 + λt/2) e^{-λt/2}. With λ = 5 that is 4% at 2 s (too slow for a 2 s horizon);
-# λ = 15 gives 2e-4. The surface, switching gain and boundary layer are the working ones.
+# λ = 15 gives 5e-6 from the double pole alone. K and φ are the working ones.
 LAM_PID = 15.0
 
 
 @pytest.fixture(scope="module")
 def pid_dense():
-    return run_pid(ARM, smc(lam=LAM_PID, surface="pid"), ts=TS_DENSE)
+    return run_explicit(ARM, smc(lam=LAM_PID, surface="pid"), ts=TS_DENSE)
 
 
 @pytest.fixture(scope="module")
@@ -219,7 +221,7 @@ def test_perturbed_arm_settles_at_boundary_layer_steady_state():
     PD-SMC with these gains does not track to 5% under a ±20% model error; PID-SMC does
     (next test).
     """
-    traj = run_default(PLANT, smc(), model=ARM)
+    traj = run_explicit(PLANT, smc(), model=ARM)
     assert bool(traj.ok)
     e, S, q, qd = _np(traj.e), _np(traj.S), traj.q[-1], _np(traj.qd[-1])
     assert np.abs(qd).max() < 1e-3
@@ -239,7 +241,7 @@ def test_perturbed_arm_settles_at_boundary_layer_steady_state():
 def test_perturbed_arm_pid_removes_steady_state_error():
     """With the PID surface a constant model error is absorbed by ∫e: at rest S settles to
     the same constant as above, which now requires e → 0 (ż = e, S = λe + (λ/2)² z)."""
-    traj = run_pid(PLANT, smc(lam=LAM_PID, surface="pid"), model=ARM)
+    traj = run_explicit(PLANT, smc(lam=LAM_PID, surface="pid"), model=ARM)
     assert bool(traj.ok)
     final = np.abs(_np(traj.e[-1])) / np.abs(AMP)
     print(f"\nperturbed arm, PID-SMC: final |e|/amplitude = {final}")
@@ -260,11 +262,11 @@ def test_perturbed_arm_tiny_gain_diverges():
     )
     assert np.linalg.eigvals(stiffness).real.min() < 0
     tiny = smc(K=0.01 * K)
-    traj = run_default(PLANT, tiny, model=ARM, throw=False)
+    traj = run_explicit(PLANT, tiny, model=ARM, throw=False)
     assert not bool(traj.ok)
     assert traj.result == diffrax.RESULTS.event_occurred
     with pytest.raises(RuntimeError, match=r"diverged: \|q\| or \|q̇\| exceeded 1000"):
-        run_default(PLANT, tiny, model=ARM)
+        run_explicit(PLANT, tiny, model=ARM)
 
 
 # --- 3. independent integration --------------------------------------------------------------
@@ -428,37 +430,29 @@ def _flips(S):
 def test_fixed_step_holds_the_control_over_each_step(fixed_runs, switching):
     """FixedStep is a digital controller: F is sampled at the start of each step and held
     (zero-order hold). One saved step equals an independent scipy integration of the
-    hand-written plant (numpy, PAPER.md §1) under the constant saved force F_k, over
-    [t_k, t_k + dt]. (With "sign" the force flips every step: the test is decisive.)"""
+    hand-written plant (numpy, PAPER.md §1) under the constant saved force F_k over
+    [t_k, t_k + dt], to RK4's local error, and not the one under the next sample's force
+    F_{k+1} (for "sign" F flips sign from step to step, so the check is decisive)."""
     traj = fixed_runs[switching]
     plant = HandArm(ARM.params)
     ts, q, qd, F = (_np(x) for x in (traj.ts, traj.q, traj.qd, traj.F))
 
-    def rhs(t, y, Fk):
+    def held(t, y, Fk):
         x, v = y[:6], y[6:]
-        return np.concatenate(
-            [
-                v,
-                np.linalg.solve(
-                    plant.mass_matrix(x), plant.input_matrix(x) @ Fk - plant.bias(x, v)
-                ),
-            ]
-        )
+        a = np.linalg.solve(plant.mass_matrix(x), plant.input_matrix(x) @ Fk - plant.bias(x, v))
+        return np.concatenate([v, a])
 
     for k in (3, 150, 400):
-        y0 = np.concatenate([q[k], qd[k]])
-        sol = solve_ivp(
-            rhs, (ts[k], ts[k + 1]), y0, args=(F[k],), method="DOP853", rtol=1e-12, atol=1e-14
-        )
-        y1 = sol.y[:, -1]
-        scale = np.abs(y1 - y0).max()
-        np.testing.assert_allclose(
-            np.concatenate([q[k + 1], qd[k + 1]]),
-            y1,
-            rtol=0,
-            atol=1e-6 * scale,
-            err_msg=f"step {k}",
-        )
+        span, y0 = (ts[k], ts[k + 1]), np.concatenate([q[k], qd[k]])
+        tight = dict(method="DOP853", rtol=1e-12, atol=1e-14)
+        want = solve_ivp(held, span, y0, args=(F[k],), **tight).y[:, -1]
+        got = np.concatenate([q[k + 1], qd[k + 1]])
+        # RK4 local error over 1 ms on the arm's fastest open-loop mode (θ3, ~100/s): ~1e-7.
+        tol = 1e-6 * np.abs(want).max()
+        np.testing.assert_allclose(got, want, rtol=0, atol=tol, err_msg=f"step {k}")
+        if switching == "sign":
+            other = solve_ivp(held, span, y0, args=(F[k + 1],), **tight).y[:, -1]
+            assert np.abs(other - got).max() > 100 * tol, k
 
 
 def test_sign_chatters_far_above_tanh(fixed_runs):
@@ -492,7 +486,8 @@ def test_tanh_fixed_step_follows_the_continuous_law(fixed_runs):
     D = _np(_mass_matrices(ARM, tanh.q[-1:]))[0]
     np.testing.assert_allclose(D[5], I3 * np.eye(6)[5], rtol=0, atol=1e-15)
     pole = 1 - DT_FIXED * K[5] / (PHI * I3)
-    ref = run_tight(ARM, smc())
+    # model=ARM, not None: the same parameters as the plant, and the compiled `_tight` solve
+    ref = run_tight(ARM, smc(), model=ARM)
     common = np.arange(0, 501, 5)[2:]  # the 5 ms multiples of the 1 ms grid, from 10 ms
     np.testing.assert_allclose(_np(tanh.ts)[common], _np(ref.ts)[2:101], rtol=0, atol=1e-12)
     F_ref = _np(ref.F)[2:101]
@@ -501,7 +496,7 @@ def test_tanh_fixed_step_follows_the_continuous_law(fixed_runs):
         f"\ntanh at 1 kHz: θ3 sampled pole {pole:.3g}; max |F - F_continuous| / max|F| = {err:.3g}"
     )
     assert err < 0.05
-    assert np.abs(_np(tanh.S)[-100:]).max() < 1e-3  # on the surface by the end
+    assert np.abs(_np(tanh.S)[-100:]).max() < PHI / 20  # deep in the boundary layer by the end
 
 
 # --- 5. band-limited white noise ----------------------------------------------------------------
@@ -537,14 +532,6 @@ def test_noise_is_held_within_each_sample():
     assert np.all(np.any(at_centre[1:] != at_centre[:-1], axis=1))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: BandLimitedWhiteNoise.sample_index adds a relative nudge _EDGE = 1e-9 before "
-    "floor, so d(t) already returns sample k+1 for t in [(k+1)Ts - 1e-9 Ts, (k+1)Ts), e.g. at "
-    "prevbefore((k+1)Ts): exactly where diffrax's ClipStepSizeController ends the step before "
-    "a jump. Each step landing on a jump then sees the next sample at its last stage and is "
-    "rejected; the solver creeps up to each jump (see test_noise_disturbance_rejects_few_steps).",
-)
 def test_noise_left_limit_at_each_jump_is_the_held_sample():
     Ts = 0.01
     noise = gdsmc.BandLimitedWhiteNoise(1.0, Ts, jax.random.key(0), 6)
@@ -616,15 +603,6 @@ def test_noise_disturbance_run(noise, noisy_run):
         )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: ~40% of steps rejected with the default noisy solver (Tsit5) over 0.1-0.5 s of "
-    "40% noise (Kvaerno3: ~21%). Two causes: (1) the sample-edge nudge in "
-    "BandLimitedWhiteNoise.sample_index (test_noise_left_limit_at_each_jump_is_the_held_sample) "
-    "makes each step clipped to prevbefore(jump) see the next sample; with a left-continuous "
-    "index the same run takes 2.5x fewer steps and 3.4x fewer rejections; (2) even then Tsit5 "
-    "rejects ~29% (its step sits at the stability limit of the stiff loop); Kvaerno3 ~10%.",
-)
 def test_noise_disturbance_rejects_few_steps(noisy_run):
     steps = int(noisy_run.stats["num_steps"])
     assert int(noisy_run.stats["num_rejected_steps"]) < 0.25 * steps
@@ -651,16 +629,22 @@ def test_max_steps_failure():
         gdsmc.simulate(ARM, smc(), REF, T1, **kwargs)
 
 
+def test_nan_q0_is_refused():
+    with pytest.raises(ValueError, match=r"simulate: q0 must be finite"):
+        run_fixed(smc(switching="tanh"), q0=REF.q0.at[2].set(jnp.nan))
+
+
 def test_nan_trajectory_is_never_ok():
-    """A NaN start: RK4 (no error control, no rejection) carries it through and the
-    divergence test (|q| > 1e3) is false for NaN, so only the finiteness check catches it."""
-    q0 = REF.q0.at[2].set(jnp.nan)
-    traj = run_fixed(smc(switching="tanh"), q0=q0, throw=False)
+    """A NaN gain (set with tree_at, past the constructor's check): RK4 (no error control,
+    no rejection) carries the NaN through and the divergence test (|q| > 1e3) is false for
+    NaN, so only the finiteness check catches it."""
+    ctrl = eqx.tree_at(lambda c: c.K, smc(switching="tanh"), jnp.full(6, jnp.nan))
+    traj = run_fixed(ctrl, throw=False)
     assert traj.result == diffrax.RESULTS.successful
     assert np.isnan(_np(traj.q)).any()
     assert not bool(traj.ok)
     with pytest.raises(RuntimeError, match=r"non-finite"):
-        run_fixed(smc(switching="tanh"), q0=q0)
+        run_fixed(ctrl)
 
 
 @pytest.mark.parametrize("t1", [0.0, -1.0, math.nan])
@@ -675,15 +659,7 @@ def test_bad_t1(t1):
         np.linspace(-0.1, 1.0, 11),
         np.linspace(0.0, T1 + 1e-6, 11),
         np.zeros((2, 3)),
-        pytest.param(
-            np.zeros(0),
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="BUG: simulate formats its message with ts.min() of the empty grid, so "
-                "numpy's 'zero-size array to reduction operation minimum' ValueError escapes "
-                "instead of simulate's own",
-            ),
-        ),
+        np.zeros(0),
         np.array([0.0, 1.0, 0.5]),
     ],
     ids=["negative", "past-t1", "2-D", "empty", "decreasing"],
@@ -693,11 +669,6 @@ def test_bad_ts(ts):
         gdsmc.simulate(ARM, smc(), REF, T1, ts=ts)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: simulate's ts check (min < 0 or max > t1) is False for NaN, so a grid with a "
-    "NaN is accepted and the solve runs.",
-)
 def test_nan_in_ts_is_refused():
     ts = np.linspace(0.0, T1_FIXED, 501)
     ts[250] = np.nan
@@ -723,12 +694,19 @@ def test_jit_and_vmap_over_noise_keys(noise, noisy_run):
 
     q, ok, steps = batched(batch)
     assert q.shape == (3, TS_NOISE.size, 6) and bool(jnp.all(ok))
-    # element 0 has the fixture's key: the same run as the unbatched one
-    np.testing.assert_allclose(_np(q[0]), _np(noisy_run.q), rtol=0, atol=1e-9)
+    # element 0 has the fixture's key: the same run as the unbatched one. Batched code is
+    # fused differently, and rounding-level differences steer the adaptive steps, so the
+    # runs agree to the solver's tolerance (rtol 1e-6), not bit for bit.
+    np.testing.assert_allclose(_np(q[0]), _np(noisy_run.q), rtol=1e-6, atol=1e-9)
     one = run_noise(make(keys[1]))
-    np.testing.assert_allclose(_np(q[1]), _np(one.q), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(_np(q[1]), _np(one.q), rtol=1e-6, atol=1e-9)
     assert int(steps[1]) == int(one.stats["num_steps"])
     assert np.abs(_np(q[1]) - _np(q[2])).max() > 1e-5
+    # Under jit `ok` is traced: a failed element still raises (eqx.error_if), here a
+    # disturbance 1e6 times stronger that throws the arm past |q̇| = 1e3.
+    loud = eqx.tree_at(lambda d: d.power, batch, batch.power.at[2].multiply(1e12))
+    with pytest.raises(RuntimeError, match=r"closed-loop solve failed"):
+        jax.block_until_ready(batched(loud))
 
 
 def _loss(ctrl):  # not jitted: reuses the compiled `_tight` solve

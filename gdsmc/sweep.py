@@ -1,0 +1,282 @@
+"""Monte-Carlo robustness sweeps: many noise seeds and perturbed arms, vmapped and sharded.
+
+Sample i draws its perturbed arm and its noise key from `fold_in(key, i)` alone, so the
+numbers depend on (key, i) only: not on the chunk size, the device count or the process
+count. Samples run in fixed-size chunks (one compilation), each chunk split across all
+visible devices with `jax.shard_map` over a 1-D mesh on the sample axis; only per-sample
+metrics are kept, never trajectories, so memory is bounded by the chunk.
+
+Multi-host: call `jax.distributed.initialize()` (or pass `distributed=True`) in every
+process before the sweep; the mesh then spans every process's devices, each process
+computes the chunks' shards on its own devices, and the metrics are all-gathered so every
+process returns the whole `SweepResult`. Launch one process per host with the usual
+`JAX_COORDINATOR_ADDRESS`, `JAX_NUM_PROCESSES`, `JAX_PROCESS_ID` environment (or your
+cluster's auto-detection, e.g. SLURM).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+from jaxtyping import PRNGKeyArray
+
+from . import metrics as metrics_lib
+from .controllers import AbstractController
+from .cost import TrackingCost
+from .disturbances import noise_for_std
+from .dynamics import ContinuumArm, Plant
+from .references import AbstractReference
+from .simulate import relative_noise, simulate
+
+DEFAULT_METRICS = (
+    "rms_error",
+    "overshoot_pct",
+    "settling_time",
+    "control_rms",
+    "chattering",
+    "iae",
+    "control_peak",
+)
+DEFAULT_CHUNK = 64
+DEFAULT_COST = TrackingCost()
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepResult:
+    """Per-sample metrics of a sweep.
+
+    - `metrics`: dict of (n,) arrays (`cost` and the `summary` keys asked for); NaN where a
+      sample failed.
+    - `ok`: (n,) bool, the sample's solve succeeded and every value is finite.
+    - `keys`: (n,) the per-sample PRNG keys (`fold_in(key, i)`).
+    """
+
+    metrics: dict[str, np.ndarray]
+    ok: np.ndarray
+    keys: jax.Array
+
+    @property
+    def n_failed(self) -> int:
+        return int(np.sum(~self.ok))
+
+    def summary(self) -> dict:
+        """Per metric: mean, std, p5, p50, p95 over the ok samples (failed samples are
+        excluded, never averaged in as NaN), with the counts of ok and failed samples."""
+        out = {}
+        for name, values in self.metrics.items():
+            v = np.asarray(values)[self.ok]
+            v = v[np.isfinite(v)]
+            if v.size == 0:
+                stats = dict.fromkeys(("mean", "std", "p5", "p50", "p95"), float("nan"))
+            else:
+                p5, p50, p95 = np.percentile(v, [5, 50, 95])
+                stats = {
+                    "mean": float(v.mean()),
+                    "std": float(v.std()),
+                    "p5": float(p5),
+                    "p50": float(p50),
+                    "p95": float(p95),
+                }
+            stats["count"] = int(v.size)
+            out[name] = stats
+        out["n_ok"] = int(self.ok.sum())
+        out["n_failed"] = self.n_failed
+        return out
+
+
+class _Sampler(eqx.Module):
+    """Everything one sample needs; `__call__(index)` returns its metrics and ok flag."""
+
+    plant: Plant
+    controller: AbstractController
+    reference: AbstractReference
+    model: Plant | None
+    noise_std: jax.Array | None
+    key: PRNGKeyArray
+    cost: Callable
+    simulate_kwargs: dict
+    t1: float = eqx.field(static=True)
+    uncertainty: float = eqx.field(static=True)
+    noise_sample_time: float = eqx.field(static=True)
+    names: tuple[str, ...] = eqx.field(static=True)
+
+    def __call__(self, index):
+        k = jax.random.fold_in(self.key, index)
+        kp, kn = jax.random.split(k)
+        plant = self.plant
+        if self.uncertainty:
+            plant = ContinuumArm(plant.params.perturbed(kp, self.uncertainty), plant.rotation)
+        noise = None
+        if self.noise_std is not None:
+            noise = noise_for_std(self.noise_std, self.noise_sample_time, kn)
+        traj = simulate(
+            plant,
+            self.controller,
+            self.reference,
+            self.t1,
+            model=self.model,
+            disturbance=noise,
+            throw=False,
+            **self.simulate_kwargs,
+        )
+        m = metrics_lib.summary(traj, self.reference)
+        out = {name: m[name] for name in self.names}
+        out["cost"] = self.cost(traj, self.reference)
+        ok = traj.ok & jnp.all(
+            jnp.stack([jnp.isfinite(v) | (name == "settling_time") for name, v in out.items()])
+        )
+        return {name: jnp.where(ok, v, jnp.nan) for name, v in out.items()}, ok
+
+
+@eqx.filter_jit
+def _run_chunk(sampler: _Sampler, indices, mesh: Mesh):
+    """The samples `indices`, split across the mesh's devices; each device vmaps its share."""
+
+    arrays, static = eqx.partition(sampler, eqx.is_array)
+
+    def local(arrays, idx):
+        return jax.vmap(eqx.combine(arrays, static))(idx)
+
+    spec = P("samples")
+    # check_vma=False: diffrax's while loops mix replicated and per-device carries, which
+    # the varying-axes checker rejects; each device's samples are independent anyway.
+    fn = jax.shard_map(local, mesh=mesh, in_specs=(P(), spec), out_specs=spec, check_vma=False)
+    return fn(arrays, indices)
+
+
+def sweep(
+    plant: Plant,
+    controller: AbstractController,
+    reference: AbstractReference,
+    t1: float,
+    *,
+    n: int,
+    key: PRNGKeyArray,
+    uncertainty: float = 0.0,
+    noise_level: float | None = None,
+    noise_sample_time: float = 0.005,
+    model: Plant | None = None,
+    chunk: int | None = None,
+    metrics: tuple[str, ...] | None = None,
+    cost: Callable = DEFAULT_COST,
+    devices: list | None = None,
+    distributed: bool = False,
+    progress: bool | Callable[[int, int], None] = False,
+    **simulate_kwargs,
+) -> SweepResult:
+    """Monte-Carlo robustness of `controller`: `n` closed-loop runs, each on its own
+    perturbed arm and noise realisation.
+
+    **Arguments:**
+    - `plant`, `controller`, `reference`, `t1`: the closed loop (extra keywords go to
+      `simulate`).
+    - `n`: number of samples; `key`: the sweep's PRNG key.
+    - `uncertainty`: sample i's plant has m, I, k, c scaled by U[1-rel, 1+rel]
+      (`ArmParams.perturbed`; needs a `ContinuumArm`). The controller's `model` defaults to
+      the nominal `plant` then (the paper's partly uncertain arm).
+    - `noise_level`: if set, sample i gets band-limited input noise with std = level ×
+      RMS of u in the nominal undisturbed loop (`relative_noise`), its own key.
+    - `chunk`: samples per compiled batch (default 64, rounded up to a multiple of the
+      device count): memory is O(chunk), not O(n).
+    - `metrics`: the `gdsmc.metrics.summary` keys kept (default rms_error, overshoot_pct,
+      settling_time, control_rms, chattering, iae, control_peak); `cost` is always kept.
+    - `devices`: the devices to shard over (default all of `jax.devices()`).
+    - `distributed`: call `jax.distributed.initialize()` first (multi-host).
+    - `progress`: True for a tqdm bar per chunk, or a callable `(done, n)`.
+
+    **Returns:** a `SweepResult`.
+    """
+    if int(n) < 1:
+        raise ValueError(f"sweep: n must be >= 1, got {n}")
+    if not 0 <= float(uncertainty) < 1:
+        raise ValueError(f"sweep: uncertainty must be in [0, 1), got {uncertainty}")
+    if noise_level is not None and not float(noise_level) >= 0:
+        raise ValueError(f"sweep: noise_level must be >= 0, got {noise_level}")
+    if chunk is not None and int(chunk) < 1:
+        raise ValueError(f"sweep: chunk must be >= 1, got {chunk}")
+    names = tuple(DEFAULT_METRICS if metrics is None else metrics)
+    for name in names:
+        if name not in metrics_lib.SUMMARY_KEYS or name == "rms_error_joint":
+            raise ValueError(
+                f"sweep: unknown metric {name!r}; choose from "
+                f"{[k for k in metrics_lib.SUMMARY_KEYS if k != 'rms_error_joint']}"
+            )
+    if uncertainty and not isinstance(plant, ContinuumArm):
+        raise ValueError("sweep: uncertainty needs a ContinuumArm plant")
+    if distributed:
+        jax.distributed.initialize()
+    devices = jax.devices() if devices is None else list(devices)
+    mesh = Mesh(np.asarray(devices), ("samples",))
+    n, ndev = int(n), len(devices)
+    chunk = DEFAULT_CHUNK if chunk is None else int(chunk)
+    chunk = min(chunk, -(-n // ndev) * ndev)
+    chunk = -(-chunk // ndev) * ndev
+    if uncertainty and model is None:
+        model = plant
+    noise_std = None
+    if noise_level is not None:
+        noise_std = relative_noise(
+            plant,
+            controller,
+            reference,
+            t1,
+            level=noise_level,
+            sample_time=noise_sample_time,
+            **simulate_kwargs,
+        ).std
+    sampler = _Sampler(
+        plant,
+        controller,
+        reference,
+        model,
+        noise_std,
+        key,
+        cost,
+        simulate_kwargs,
+        float(t1),
+        float(uncertainty),
+        float(noise_sample_time),
+        names,
+    )
+    report = _progress(progress, n)
+    sharding = NamedSharding(mesh, P("samples"))
+    parts, oks = [], []
+    for start in range(0, n, chunk):
+        idx = np.arange(start, start + chunk, dtype=np.int32)  # the last chunk is padded
+        idx = jax.device_put(idx, sharding)
+        values, ok = _run_chunk(sampler, idx, mesh)
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+
+            values, ok = multihost_utils.process_allgather((values, ok), tiled=True)
+        keep = min(chunk, n - start)
+        parts.append({k: np.asarray(v)[:keep] for k, v in values.items()})
+        oks.append(np.asarray(ok)[:keep])
+        report(start + keep)
+    result = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
+    return SweepResult(metrics=result, ok=np.concatenate(oks), keys=keys)
+
+
+def _progress(progress, n):
+    if callable(progress):
+        return lambda done: progress(done, n)
+    if not progress:
+        return lambda done: None
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=n, desc="sweep", unit="sample")
+
+    def report(done):
+        bar.update(done - bar.n)
+        if done >= n:
+            bar.close()
+
+    return report
