@@ -2,8 +2,8 @@
 
 Sample i draws its perturbed arm and its noise key from `fold_in(key, i)` alone, so the
 numbers depend on (key, i) only: not on the chunk size, the device count or the process
-count. Samples run in fixed-size chunks (one compilation), each chunk split across all
-visible devices with `jax.shard_map` over a 1-D mesh on the sample axis; only per-sample
+count. Samples run in fixed-size chunks (one compilation), each chunk's batch axis sharded
+across all visible devices over a 1-D `jax.sharding.Mesh` on the sample axis; only per-sample
 metrics are kept, never trajectories, so memory is bounded by the chunk.
 
 Multi-host: call `jax.distributed.initialize()` (or pass `distributed=True`) in every
@@ -137,18 +137,15 @@ class _Sampler(eqx.Module):
 
 @eqx.filter_jit
 def _run_chunk(sampler: _Sampler, indices, mesh: Mesh):
-    """The samples `indices`, split across the mesh's devices; each device vmaps its share."""
+    """The samples `indices`, vmapped, their batch axis sharded across the mesh's devices.
 
-    arrays, static = eqx.partition(sampler, eqx.is_array)
-
-    def local(arrays, idx):
-        return jax.vmap(eqx.combine(arrays, static))(idx)
-
-    spec = P("samples")
-    # check_vma=False: diffrax's while loops mix replicated and per-device carries, which
-    # the varying-axes checker rejects; each device's samples are independent anyway.
-    fn = jax.shard_map(local, mesh=mesh, in_specs=(P(), spec), out_specs=spec, check_vma=False)
-    return fn(arrays, indices)
+    GSPMD partitioning of the jitted vmap rather than `shard_map`: lineax (inside the
+    implicit solvers' Newton steps) rejects shard_map's per-device array types.
+    """
+    sharding = NamedSharding(mesh, P("samples"))
+    indices = jax.lax.with_sharding_constraint(indices, sharding)
+    values, ok = jax.vmap(sampler)(indices)
+    return jax.lax.with_sharding_constraint((values, ok), sharding)
 
 
 def sweep(

@@ -44,22 +44,22 @@ def rel_err(a, b):
 
 # --- 1. gradients of cost∘simulate vs finite differences -------------------------------------
 
-# Tight tolerances so the finite differences resolve the derivative: at rtol = 1e-9 the
-# central difference in log-gain with h = 1e-5 agrees with the exact derivative to ~1e-8
-# (truncation ~h² ≈ 5e-10 relative; solver noise, measured, a few 1e-9), three orders
-# below the 1e-5 asserted.
+# Tight tolerances so the finite differences resolve the derivative. At rtol = 1e-9 the
+# central difference in log-gain with h = 1e-4 has truncation error ~h² ≈ 5e-8 relative;
+# any jump in the adaptive step sequence (a step accepted at θ + h, rejected at θ - h)
+# adds (jump in J) / 2h. Measured agreement: 2e-9 to 4e-8 without noise, 4e-7 with it,
+# against the 1e-5 asserted. (h = 1e-5 came within 2x of 1e-5 on the noisy case.)
 GRAD_TOLS = dict(rtol=1e-9, atol=1e-11)
-FD_H = 1e-5
+FD_H = 1e-4
 GRAD_RTOL = 1e-5
 COST = gdsmc.TrackingCost()
 NOISE_STD = jnp.array([1.0, 1.0, 1.0, 0.05, 0.02, 0.01])
-NOISE_BUG = (
-    "BandLimitedWhiteNoise.sample_index nudges t/Ts up by 1e-9 (_EDGE), so a step the "
-    "step-size controller ends at prevbefore(k Ts) already sees sample k: every jump is "
-    "inside a step, the solver rejects and shrinks steps at every sample (at rtol 1e-9 "
-    "here: ~4900 rejected of ~13500; ~160 of ~3300 with an exact index), and the cost "
-    "becomes noisy at the rtol level, which breaks central differences (measured FD "
-    "error 2e-3; 5e-8 with an exact index)"
+CHECKPOINT_BUG = (
+    "diffrax 0.7.2: reverse mode through RecursiveCheckpointAdjoint() (default checkpoints) "
+    "is wrong when SaveAt(ts) times fall on the ends of constant-size steps (here 1.6% off "
+    "along the random direction; reproduced on y' = -a y + sin 10t with Euler, 0.6% off); "
+    "right with checkpoints=max_steps or a save grid off the step grid, and forward mode is "
+    "right. simulate's FixedStep path could pass checkpoints=max_steps."
 )
 
 
@@ -111,7 +111,7 @@ def value_and_jvp_forward(theta, v, base, plant, model, disturbance, solver):
 # adaptive solve's derivative converges to the true one only like ~√rtol (measured on this
 # case: 4e-5, 1.7e-5, 7e-6 relative at rtol 1e-9, 1e-10, 1e-11), not to 1e-5 at a usable
 # tolerance. On a fixed grid there is no such error: the derivative is that of the
-# computed cost, and central differences confirm it to ~1e-8.
+# computed cost, and central differences confirm it to ~1e-7.
 GRAD_CASES = {
     "pd-tanh-clean-certain": dict(surface="pd", switching="tanh", noise=False, perturbed=False),
     "pid-tanh-noise-perturbed": dict(surface="pid", switching="tanh", noise=True, perturbed=True),
@@ -162,9 +162,9 @@ def grad_case(request):
     return out
 
 
-def _known_noise_bug(request, case):
-    if case["name"] == "pid-tanh-noise-perturbed":
-        request.applymarker(pytest.mark.xfail(strict=True, reason=NOISE_BUG))
+def _reverse_mode_known_bug(request, case):
+    if GRAD_CASES[case["name"]].get("solver") is not None:
+        request.applymarker(pytest.mark.xfail(strict=True, reason=CHECKPOINT_BUG))
 
 
 def test_gradient_check_is_meaningful(grad_case):
@@ -179,18 +179,18 @@ def test_gradient_check_is_meaningful(grad_case):
 
 
 def test_reverse_mode_gradient_matches_fd(request, grad_case):
-    _known_noise_bug(request, grad_case)
+    _reverse_mode_known_bug(request, grad_case)
     for name, d in grad_case["directions"].items():
         assert rel_err(d["reverse"], d["fd"]) < GRAD_RTOL, (name, d)
 
 
-def test_forward_mode_gradient_matches_fd(request, grad_case):
-    _known_noise_bug(request, grad_case)
+def test_forward_mode_gradient_matches_fd(grad_case):
     for name, d in grad_case["directions"].items():
         assert rel_err(d["forward"], d["fd"]) < GRAD_RTOL, (name, d)
 
 
-def test_forward_and_reverse_mode_agree(grad_case):
+def test_forward_and_reverse_mode_agree(request, grad_case):
+    _reverse_mode_known_bug(request, grad_case)
     # Both differentiate the same discrete solve, up to how it resolves its steps.
     for name, d in grad_case["directions"].items():
         assert rel_err(d["forward"], d["reverse"]) < 1e-7, (name, d)
@@ -283,7 +283,9 @@ def test_tune_respects_bounds(tuned):
 
 
 def test_tune_traces_once(tuned):
-    assert tuned["result"].traces == 1
+    """Fifteen iterations, one trace of the objective (none if an earlier test in the
+    session compiled the same problem structure)."""
+    assert tuned["result"].traces <= 1
 
 
 def test_fd_mode_agrees_with_autodiff(tuned):
@@ -304,7 +306,7 @@ def test_fd_mode_agrees_with_autodiff(tuned):
         gradient="fd",
         **TUNE_KW,
     )
-    assert r_fd.traces == 1
+    assert r_fd.traces <= 1
     np.testing.assert_allclose(r_fd.history["cost"], r_ad.history["cost"][:3], rtol=1e-6)
     for name in ("lam", "K"):
         step = np.log(r_ad.history[name][2]) - np.log(r_ad.history[name][0])
@@ -447,7 +449,7 @@ def test_robust_tuning_fixed_sample_is_deterministic(resampled):
     assert np.all(np.isfinite(r.history["cost"]))
     np.testing.assert_array_equal(r.history["cost"], np.full(3, r.initial_cost))
     # `resample` and the optimizer live outside the compiled objective: no retrace.
-    assert resampled.traces == 1 and r.traces == 0
+    assert resampled.traces <= 1 and r.traces == 0
     np.testing.assert_allclose(r.initial_cost, resampled.initial_cost, rtol=1e-12)
 
 
