@@ -152,6 +152,12 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
         ode_solver, dt0, args = _HeldRK4(), solver.dt, loop
         controller = diffrax.ConstantStepSize()
         max_steps = int(np.ceil(t1 / solver.dt)) + 1
+        if isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint) and adjoint.checkpoints is None:
+            # diffrax 0.7's default binomial checkpointing gives wrong reverse-mode gradients
+            # when the save times fall on the ends of constant-size steps (seen against
+            # forward mode and finite differences); a checkpoint per step is exact, and
+            # cheap at the 18 numbers a step stores.
+            adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=max_steps)
     else:
         ode_solver, dt0, args = solver, None, None
         # A PI step-size controller: on this stiff loop, where the step sits near the

@@ -266,7 +266,11 @@ def tune(
         scale, accepted = 1.0, False
         for _ in range(max_retries + 1):
             cand, cand_opt = propose(
-                state["theta"], state["opt_state"], state["g"], 1.0 / state["j0"], scale
+                state["theta"],
+                state["opt_state"],
+                state["g"],
+                jnp.asarray(1.0 / state["j0"]),
+                jnp.asarray(scale),  # arrays, not floats: a new step scale is no recompile
             )
             c, g, ok = evaluate(cand, key_at(it + 1))
             if bool(ok):

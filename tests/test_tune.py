@@ -54,13 +54,6 @@ FD_H = 1e-4
 GRAD_RTOL = 1e-5
 COST = gdsmc.TrackingCost()
 NOISE_STD = jnp.array([1.0, 1.0, 1.0, 0.05, 0.02, 0.01])
-CHECKPOINT_BUG = (
-    "diffrax 0.7.2: reverse mode through RecursiveCheckpointAdjoint() (default checkpoints) "
-    "is wrong when SaveAt(ts) times fall on the ends of constant-size steps (here 1.6% off "
-    "along the random direction; reproduced on y' = -a y + sin 10t with Euler, 0.6% off); "
-    "right with checkpoints=max_steps or a save grid off the step grid, and forward mode is "
-    "right. simulate's FixedStep path could pass checkpoints=max_steps."
-)
 
 
 def closed_loop_cost(theta, base, plant, model, disturbance, solver, adjoint):
@@ -162,11 +155,6 @@ def grad_case(request):
     return out
 
 
-def _reverse_mode_known_bug(request, case):
-    if GRAD_CASES[case["name"]].get("solver") is not None:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=CHECKPOINT_BUG))
-
-
 def test_gradient_check_is_meaningful(grad_case):
     """Every direction tested has a derivative well above the FD resolution, and the
     random direction mixes all twelve gains."""
@@ -179,7 +167,6 @@ def test_gradient_check_is_meaningful(grad_case):
 
 
 def test_reverse_mode_gradient_matches_fd(request, grad_case):
-    _reverse_mode_known_bug(request, grad_case)
     for name, d in grad_case["directions"].items():
         assert rel_err(d["reverse"], d["fd"]) < GRAD_RTOL, (name, d)
 
@@ -190,7 +177,6 @@ def test_forward_mode_gradient_matches_fd(grad_case):
 
 
 def test_forward_and_reverse_mode_agree(request, grad_case):
-    _reverse_mode_known_bug(request, grad_case)
     # Both differentiate the same discrete solve, up to how it resolves its steps.
     for name, d in grad_case["directions"].items():
         assert rel_err(d["forward"], d["reverse"]) < 1e-7, (name, d)
