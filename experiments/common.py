@@ -234,6 +234,9 @@ class RunDir:
         if self.out.exists():
             old = self.out.with_name(f".{self.out.name}.old-{os.getpid()}")
             os.rename(self.out, old)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(self.tmp, 0o777 & ~umask)  # mkdtemp makes it private; a run dir is not
         os.rename(self.tmp, self.out)
         if old is not None:
             shutil.rmtree(old)

@@ -222,10 +222,14 @@ def results_markdown(out: dict) -> str:
     """One table, ours beside the paper's, and what agrees and what cannot."""
     r = out["results"]
 
-    def fmt(x, kind):
+    def fmt(x, kind, ok=True):
         if x is None or x != x:
-            return "failed"
-        return f"{x:.3g} %" if kind == "overshoot_pct" else f"{x:.3g}"
+            if not ok:
+                return "failed"
+            return "not settled" if kind == "settling_time" else "—"
+        if kind == "overshoot_pct":
+            return "0 %" if abs(x) < 1e-6 else f"{x:.3g} %"
+        return f"{x:.3g}"
 
     lines = [
         "# Reproduction of Piltan & Tayebi Haghighi (2012), figures 3-8",
@@ -246,8 +250,8 @@ def results_markdown(out: dict) -> str:
             p_smc = fmt(paper["smc"], key) if "smc" in paper else "—"
             p_gd = fmt(paper["gdsmc"], key) if "gdsmc" in paper else "—"
             lines.append(
-                f"| {label} | {cond} | {fmt(r['smc'][cond][key], key)} | "
-                f"{fmt(r['gdsmc'][cond][key], key)} | {p_smc} | {p_gd} |"
+                f"| {label} | {cond} | {fmt(r['smc'][cond][key], key, r['smc'][cond]['ok'])} | "
+                f"{fmt(r['gdsmc'][cond][key], key, r['gdsmc'][cond]['ok'])} | {p_smc} | {p_gd} |"
             )
     tr = out["tune"]
     j0, j1 = tr.initial_cost, tr.best_cost
