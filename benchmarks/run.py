@@ -198,6 +198,81 @@ def main(argv=None):
     for r in records[-5:]:
         print(r, flush=True)
 
+    # sweep: noisy 10 s trajectories per second (per-trajectory times: lower is faster)
+    n_sweep = 8 if args.quick else 64
+    kw = {
+        "n": n_sweep,
+        "key": jax.random.key(2),
+        "uncertainty": 0.2,
+        "noise_level": 0.4,
+        "chunk": n_sweep,
+    }
+    gdsmc.sweep(arm, ctrl, ref, T1, **kw)  # compile
+    t = time.perf_counter()
+    res = gdsmc.sweep(arm, ctrl, ref, T1, **kw)
+    sweep_s = (time.perf_counter() - t) / n_sweep
+    loop_n = min(n_sweep, 4)
+    t = time.perf_counter()
+    for i in range(loop_n):
+        kp, kn = jax.random.split(jax.random.fold_in(jax.random.key(2), i))
+        plant = gdsmc.ContinuumArm(arm.params.perturbed(kp, 0.2))
+        d = gdsmc.noise_for_std(noise.std, noise.sample_time, kn)
+        jax.block_until_ready(gdsmc.simulate(plant, ctrl, ref, T1, model=arm, disturbance=d).q)
+    loop_s = (time.perf_counter() - t) / loop_n
+    fd = next(r for r in records if r["name"] == "forward_disturbed")
+    devices = len(jax.devices())
+    records.append(
+        record(
+            "sweep",
+            sweep_s,
+            "loop-simulate",
+            loop_s,
+            n_sweep,
+            f"per trajectory; {devices} device(s); {res.n_failed} failed; loop "
+            f"of {loop_n} compiled simulate calls (first call excluded)",
+        )
+    )
+    records.append(
+        record(
+            "sweep",
+            sweep_s,
+            "scipy-LSODA-loop",
+            fd["baseline_s"],
+            n_sweep,
+            "per trajectory, from the forward_disturbed LSODA solve",
+        )
+    )
+    for r in records[-2:]:
+        print(r, flush=True)
+
+    # controller_step: one jitted SMC call (a 1 kHz loop has 1000 µs) against numpy
+    q, qd = jnp.asarray(q0 + 0.01), jnp.full(6, 0.1)
+    zeros = jnp.zeros(6)
+    step = eqx.filter_jit(lambda c, q, qd: c(arm, q, qd, ref.qf, zeros, zeros))
+    _, ctrl_s, _ = timed(lambda: step(ctrl, q, qd), 2000)
+    qn, qdn = np.asarray(q), np.asarray(qd)
+
+    def numpy_law():
+        S = qdn + LAM * (qn - qf)
+        u = hand.mass_matrix(qn) @ (-LAM * qdn) + hand.bias(qn, qdn) - K * np.tanh(S / PHI)
+        return np.linalg.solve(hand.input_matrix(qn), u)
+
+    t = time.perf_counter()
+    for _ in range(2000):
+        numpy_law()
+    np_s = (time.perf_counter() - t) / 2000
+    records.append(
+        record(
+            "controller_step",
+            ctrl_s,
+            "numpy",
+            np_s,
+            1,
+            "one call, dispatch included (jitted, on the host)",
+        )
+    )
+    print(records[-1], flush=True)
+
     # a whole tuning run, compilation included, against the same iterations with FD
     steps = 5 if args.quick else 20
     for mode in ("autodiff", "fd"):

@@ -33,15 +33,6 @@ from common import (
 
 CONDITIONS = ("nominal", "disturbed", "uncertain")
 CONTROLLERS = ("smc", "gdsmc")
-METRIC_KEYS = (
-    "rms_error",
-    "overshoot_pct",
-    "settling_time",
-    "control_rms",
-    "chattering",
-    "iae",
-    "control_peak",
-)
 
 # The paper's reported numbers (PAPER.md §4). Its "percent increase" arithmetic on them is
 # wrong and is not reproduced.
@@ -167,13 +158,13 @@ def run(cfg: Config) -> dict:
             )
             trajs[name][cond] = tr
             m = gdsmc.metrics.summary(tr, ref)
-            row = {k: float(m[k]) for k in METRIC_KEYS}
+            row = {k: float(m[k]) for k in gdsmc.metrics.HEADLINE_KEYS}
             row["rms_error_joint"] = np.asarray(m["rms_error_joint"])
             row["cost"] = float(cost(tr, ref))
             row["ok"] = bool(tr.ok)
             row["solver_steps"] = int(tr.stats["num_steps"])
             if not row["ok"]:
-                row.update({k: float("nan") for k in (*METRIC_KEYS, "cost")})
+                row.update({k: float("nan") for k in (*gdsmc.metrics.HEADLINE_KEYS, "cost")})
             results[name][cond] = row
     hist = result.history
     picks = np.unique(np.linspace(0, len(hist["cost"]) - 1, cfg.snapshots).round().astype(int))

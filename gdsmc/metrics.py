@@ -34,6 +34,17 @@ SUMMARY_KEYS = (
     "chattering",
 )
 
+# The scalar headline numbers of a run: what sweeps keep per sample and tables report.
+HEADLINE_KEYS = (
+    "rms_error",
+    "overshoot_pct",
+    "settling_time",
+    "control_rms",
+    "chattering",
+    "iae",
+    "control_peak",
+)
+
 
 def _first_true(mask: Bool[Array, " T"]) -> tuple[Array, Array]:
     """Index of the first `True` in `mask`, and whether there is one."""

@@ -35,15 +35,7 @@ from .dynamics import ContinuumArm, Plant
 from .references import AbstractReference
 from .simulate import relative_noise, simulate
 
-DEFAULT_METRICS = (
-    "rms_error",
-    "overshoot_pct",
-    "settling_time",
-    "control_rms",
-    "chattering",
-    "iae",
-    "control_peak",
-)
+DEFAULT_METRICS = metrics_lib.HEADLINE_KEYS
 DEFAULT_CHUNK = 64
 DEFAULT_COST = TrackingCost()
 
