@@ -248,8 +248,10 @@ def main(argv=None):
     # controller_step: one jitted SMC call (a 1 kHz loop has 1000 µs) against numpy
     q, qd = jnp.asarray(q0 + 0.01), jnp.full(6, 0.1)
     zeros = jnp.zeros(6)
-    step = eqx.filter_jit(lambda c, q, qd: c(arm, q, qd, ref.qf, zeros, zeros))
-    _, ctrl_s, _ = timed(lambda: step(ctrl, q, qd), 2000)
+    # jax.jit over the arrays, the controller and model closed over: what a real-time loop
+    # would call (eqx.filter_jit re-flattens the module pytrees on every call)
+    step = jax.jit(lambda q, qd: ctrl(arm, q, qd, ref.qf, zeros, zeros))
+    _, ctrl_s, _ = timed(lambda: step(q, qd), 2000)
     qn, qdn = np.asarray(q), np.asarray(qd)
 
     def numpy_law():

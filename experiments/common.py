@@ -188,7 +188,15 @@ def _tuplify(x):
 
 
 def enable_compilation_cache():
-    """JAX's persistent compilation cache under the user's cache dir: reruns skip compiling."""
+    """JAX's persistent compilation cache under the user's cache dir: reruns skip XLA's
+    compilation (not JAX's tracing, which the cache cannot hold).
+
+    JAX refuses to cache programs with host callbacks, which equinox's runtime errors use;
+    the scripts therefore run equinox with EQX_ON_ERROR=nan (a failed internal check gives
+    NaN, which every run here reports as a failed solve, `ok == False`), unless it is set.
+    """
+    if "equinox" not in sys.modules:
+        os.environ.setdefault("EQX_ON_ERROR", "nan")
     import jax
 
     base = os.environ.get("XDG_CACHE_HOME", os.path.join(os.path.expanduser("~"), ".cache"))

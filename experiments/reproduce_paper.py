@@ -138,6 +138,7 @@ def run(cfg: Config) -> dict:
         level=cfg.noise.level,
         sample_time=cfg.noise.sample_time,
         key=jax.random.key(cfg.noise.seed),
+        model=arm,
         **sim,
     )
     perturbed = gdsmc.ContinuumArm(
@@ -145,10 +146,12 @@ def run(cfg: Config) -> dict:
         rotation=a.rotation,
     )
     setups = {
-        "nominal": (arm, None, None),
-        "disturbed": (arm, None, noise),
+        "nominal": (arm, arm, None),
+        "disturbed": (arm, arm, noise),
         "uncertain": (perturbed, arm, None),
     }
+    # model=arm passed explicitly everywhere (rather than None for the certain arm): the
+    # same numbers, and one compiled solve serves the nominal and the uncertain runs.
     trajs, results = {}, {}
     for name, ctrl in (("smc", smc), ("gdsmc", gd)):
         trajs[name], results[name] = {}, {}
@@ -171,7 +174,9 @@ def run(cfg: Config) -> dict:
     snapshots = []
     for i in picks:
         ctrl = eqx_set(smc, lam=hist["lam"][i], K=hist["K"][i])
-        snapshots.append((int(i), gdsmc.simulate(arm, ctrl, ref, t1, throw=False, **sim)))
+        snapshots.append(
+            (int(i), gdsmc.simulate(arm, ctrl, ref, t1, model=arm, throw=False, **sim))
+        )
     timings["evaluation"] = time.perf_counter() - t
     return {
         "arm": arm,

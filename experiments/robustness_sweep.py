@@ -111,12 +111,12 @@ def main(argv: list[str] | None = None) -> dict:
         # must precede JAX's backend start-up: one XLA host device per core
         flags = os.environ.get("XLA_FLAGS", "")
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={cfg.devices}"
-    import diffrax
     import jax
 
     jax.config.update("jax_enable_x64", True)
     if cfg.output.cache:
         common.enable_compilation_cache()
+    import diffrax
     import jax.numpy as jnp
     import numpy as np
     import optax
