@@ -30,10 +30,9 @@ from jaxtyping import PRNGKeyArray
 from . import metrics as metrics_lib
 from .controllers import AbstractController
 from .cost import TrackingCost
-from .disturbances import noise_for_std
 from .dynamics import ContinuumArm, Plant
 from .references import AbstractReference
-from .simulate import relative_noise, simulate
+from .simulate import relative_noise, sample_condition, simulate
 
 DEFAULT_METRICS = metrics_lib.HEADLINE_KEYS
 DEFAULT_CHUNK = 64
@@ -100,14 +99,13 @@ class _Sampler(eqx.Module):
     names: tuple[str, ...] = eqx.field(static=True)
 
     def __call__(self, index):
-        k = jax.random.fold_in(self.key, index)
-        kp, kn = jax.random.split(k)
-        plant = self.plant
-        if self.uncertainty:
-            plant = ContinuumArm(plant.params.perturbed(kp, self.uncertainty), plant.rotation)
-        noise = None
-        if self.noise_std is not None:
-            noise = noise_for_std(self.noise_std, self.noise_sample_time, kn)
+        plant, noise = sample_condition(
+            self.plant,
+            jax.random.fold_in(self.key, index),
+            self.uncertainty,
+            self.noise_std,
+            self.noise_sample_time,
+        )
         traj = simulate(
             plant,
             self.controller,

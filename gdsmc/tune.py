@@ -29,10 +29,9 @@ from jaxtyping import PRNGKeyArray
 
 from .controllers import AbstractController
 from .cost import TrackingCost
-from .disturbances import noise_for_std
 from .dynamics import ContinuumArm, Plant
 from .references import AbstractReference
-from .simulate import relative_noise, simulate
+from .simulate import relative_noise, sample_condition, simulate
 
 GRADIENTS = ("autodiff", "forward", "reverse", "fd")
 # "autodiff" resolves to the mode benchmarks/run.py measures fastest for the 12 gains of
@@ -339,13 +338,14 @@ class _Objective(eqx.Module):
 
     def sample(self, k):
         """One robust-tuning sample: a perturbed plant and a noise realisation."""
-        kp, kn = jax.random.split(k)
-        p, d = self.plant, self.disturbance
-        if self.uncertainty:
-            p = ContinuumArm(p.params.perturbed(kp, self.uncertainty), p.rotation)
-        if self.noise_std is not None:
-            d = noise_for_std(self.noise_std, self.noise_sample_time, kn)
-        return p, d
+        return sample_condition(
+            self.plant,
+            k,
+            self.uncertainty,
+            self.noise_std,
+            self.noise_sample_time,
+            self.disturbance,
+        )
 
     def loss(self, theta, k):
         """(mean cost, all solves ok) at log-gains `theta`, samples drawn from `k`."""
