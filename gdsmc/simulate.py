@@ -67,9 +67,20 @@ class FixedStep(eqx.Module):
     This is what the discontinuous "sign" law needs: adaptive steps cannot resolve
     chattering, and evaluating sgn(S) inside the RK4 stages lets opposite-signed stages
     cancel, which hides it. Sample-and-hold makes the chattering physical: the sign law
-    switches at most once per step, as on a real controller."""
+    switches at most once per step, as on a real controller.
+
+    `hold=False`: plain RK4 of the continuous-time loop, the law evaluated in every stage
+    (what a hand-written fixed-step integrator does; `benchmarks/` compares it with numba).
+
+    Explicit RK4 is stable only for |dt λ| < 2.78 over the closed loop's eigenvalues λ.
+    The SMC's boundary layer makes the loop stiff: with the experiments' gains (K_θ = 1,
+    φ = 0.2) the loop at the target has λ ≈ -20000/s, so dt must be below ~0.14 ms; at
+    1 ms that mode is unstable and the tanh saturation turns it into numerical chattering
+    (a wrong answer, not a failed solve). The adaptive default solvers have no such limit.
+    """
 
     dt: float = eqx.field(static=True)
+    hold: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
         if not self.dt > 0:
@@ -141,15 +152,23 @@ def _diverged(divergence):
     return cond_fn
 
 
+def _jump_ts(loop: ClosedLoop, t1: float) -> list[float]:
+    """Where the closed loop's inputs jump in (0, t1): the reference's `jump_ts()` and
+    those of any disturbance or measurement noise that defines `jump_ts(t1)` (as
+    `BandLimitedWhiteNoise` does; a disturbance of your own can too)."""
+    jumps = set(loop.reference.jump_ts())
+    for signal in (loop.disturbance, loop.measurement):
+        if hasattr(signal, "jump_ts"):
+            jumps |= {float(t) for t in np.asarray(signal.jump_ts(t1)) if 0 < t < t1}
+    return sorted(jumps)
+
+
 @eqx.filter_jit
 def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint):
-    jumps = sorted(set(loop.reference.jump_ts()))
-    if isinstance(loop.disturbance, BandLimitedWhiteNoise):
-        jumps = sorted(set(jumps) | set(loop.disturbance.jump_ts(t1).tolist()))
-    if isinstance(loop.measurement, BandLimitedWhiteNoise):
-        jumps = sorted(set(jumps) | set(loop.measurement.jump_ts(t1).tolist()))
+    jumps = _jump_ts(loop, t1)
     if isinstance(solver, FixedStep):
-        ode_solver, dt0, args = _HeldRK4(), solver.dt, loop
+        ode_solver, args = (_HeldRK4(), loop) if solver.hold else (RK4(), None)
+        dt0 = solver.dt
         controller = diffrax.ConstantStepSize()
         max_steps = int(np.ceil(t1 / solver.dt)) + 1
         if isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint) and adjoint.checkpoints is None:

@@ -400,6 +400,39 @@ def test_tanh_fixed_step_follows_the_continuous_law(fixed_runs):
     assert np.abs(_np(tanh.S)[-100:]).max() < PHI / 20  # deep in the boundary layer by the end
 
 
+def _rk4_error(ctrl, dt):
+    """(max |q| error of FixedStep(dt, hold=False) against the rtol 1e-10 run (1 s), ok)."""
+    fixed = gdsmc.FixedStep(dt, hold=False)
+    got = gdsmc.simulate(ARM, ctrl, REF, T1_TIGHT, ts=TS_TIGHT, model=ARM, solver=fixed)
+    err = np.abs(_np(got.q) - _np(run_tight(ARM, ctrl, model=ARM).q)).max()
+    return float(err), bool(got.ok)
+
+
+def test_rk4_without_hold_is_fourth_order_inside_its_stability_region():
+    """FixedStep(hold=False) is classical RK4 of the continuous loop. With the working
+    gains, θ3's boundary-layer pole is K6/(φ I3) = 2000/s, so dt = 1 ms has dt|λ| = 2,
+    inside RK4's stability region (2.78), and from 0.5 ms on halving dt cuts the error by
+    ~2^4 = 16 (at 1 ms, dt|λ| = 2 is not yet asymptotic: ~23)."""
+    e1, e2, e3 = (_rk4_error(smc(), dt)[0] for dt in (1e-3, 5e-4, 2.5e-4))
+    print(f"\nRK4 max|q error|: dt 1 ms {e1:.3g}, 0.5 ms {e2:.3g}, 0.25 ms {e3:.3g}")
+    assert 12 < e2 / e3 < 20
+    assert e3 < e2 < e1 < 1e-4
+
+
+def test_rk4_outside_its_stability_region_is_wrong_not_failed():
+    """With K6 ten times larger (the experiments' K_θ = 1) the pole is ~20000/s: at 1 ms
+    RK4 is outside its stability region and the tanh saturation bounds the blow-up into
+    numerical chattering, so the run completes (ok) but is wrong by far more than the
+    truncation error; at 0.1 ms (dt|λ| = 2) it is right. The FixedStep docstring says
+    so, and `benchmarks/` compares against numba at both steps."""
+    stiff = smc(K=K * np.array([1.0, 1, 1, 1, 1, 10]))
+    (wrong, ok), (right, _) = _rk4_error(stiff, 1e-3), _rk4_error(stiff, 1e-4)
+    print(f"\nstiff RK4 max|q error|: dt 1 ms {wrong:.3g}, 0.1 ms {right:.3g}")
+    assert ok
+    assert wrong > 1e-3
+    assert right < 1e-5
+
+
 # --- 5. band-limited white noise ----------------------------------------------------------------
 
 
