@@ -134,6 +134,14 @@ class ClosedLoop(eqx.Module):
         return F, u, c.sliding_surface(q_meas, qd, q_d, qd_d, z), q_meas - q_d
 
     def __call__(self, t, y, args):
+        # A nested jit: diffrax and lineax re-trace the vector field many times (each
+        # implicit stage's linearisation, every while-loop body, shape checks); jitted,
+        # JAX traces it once per signature and reuses the jaxpr, which halves the
+        # tracing time of a solve (benchmarks/compile_times.py) at no run-time cost.
+        return _vector_field(self, t, y, args)
+
+    def vector_field(self, t, y, args):
+        """(q̇, q̈, e): the closed loop's right-hand side (what `__call__` jits)."""
         q, qd, _ = y
         F, _, _, e = self.law(t, y)
         if isinstance(args, jax.Array):  # _HeldRK4 passes the held control
@@ -142,6 +150,9 @@ class ClosedLoop(eqx.Module):
         if self.disturbance is not None:
             Q = Q + self.disturbance(t)
         return qd, forward_dynamics(self.plant, q, qd, Q), e
+
+
+_vector_field = eqx.filter_jit(lambda loop, t, y, args: loop.vector_field(t, y, args))
 
 
 def _diverged(divergence):

@@ -1,0 +1,340 @@
+"""First-call compile time of simulate, of the gradient and of the sweep, cold and warm.
+
+    python benchmarks/compile_times.py [--quick] [--json PATH]
+    python benchmarks/compile_times.py --worker {simulate,gradient,sweep} --cache DIR
+
+Each measurement is a fresh Python process (a worker), so nothing is left over in JAX's
+in-memory caches: per WHAT, one empty temporary cache directory, a first worker (cold:
+everything traced, lowered and compiled by XLA, then written to the cache) and a second
+worker on the same directory (warm: XLA's compile replaced by a cache read; JAX's tracing
+and lowering are redone, the persistent cache does not hold them). The cache is set up as
+`experiments/common.py::enable_compilation_cache` does it (EQX_ON_ERROR=nan before
+equinox is imported, as JAX refuses to cache programs with host callbacks), but with
+`jax_persistent_cache_min_compile_time_secs = 0` so that every program is cached.
+
+The worker times the first call (wall, `jax.block_until_ready`) and a second call (the
+run alone), and splits the first call with JAX's own monitoring events:
+trace (`jaxpr_trace_duration`: Python through diffrax to a jaxpr), lower
+(`jaxpr_to_mlir_module_duration`: jaxpr to StableHLO), backend
+(`backend_compile_duration`: XLA's compile, or on a cache hit the cache key's hash, the
+read and the deserialisation, `cache_retrieval_time_sec` of it); other = first - second -
+(trace + lower + backend): equinox's argument filtering, eager ops, dispatch. Each is
+given as wall seconds and, in brackets, process CPU seconds: pinned to one core that
+others share, the wall is inflated by the sharing, the CPU time is what an idle core
+would show.
+
+Where the time goes (2 cores x86_64, jax 0.10.2, diffrax 0.7.2; CPU seconds): simulate
+cold 15 = trace 7.8 + XLA 7.0, warm 8.3 = trace 7.6 + cache read 0.3; gradient (forward
+mode, 12 gains) cold 25 = trace 11.3 + XLA 13.2, warm 12.4 = trace 11.2. Of the tracing,
+most is not gdsmc's Python (the right-hand side is traced 5 times, < 1 s) but JAX and
+equinox re-transforming its jaxpr inside diffrax: Kvaerno3's Jacobian (lineax
+JacobianLinearOperator: jax.linearize of the right-hand side, per implicit stage, in
+each of the while-loop bodies diffrax traces, and again under filter_eval_shape and
+closure conversion). Tried by hand (monkeypatched, same results bit for bit, same run
+time): wrapping `ClosedLoop.__call__` in a nested `eqx.filter_jit` lets JAX trace the
+right-hand side once and reuse its cached jaxpr and JVP: trace 7.6 -> 3.1 s (simulate),
+11.2 -> 5.5 s (gradient); warm first calls 8.3 -> 3.9 s and 12.4 -> 6.7 s, cold 15.1 ->
+10.5 s and 25.2 -> 18.9 s. `jax.export` of `_solve` (serialised StableHLO on disk; needs
+the `flatbuffers` package) skips tracing altogether: warm first call 0.49 s with the
+run, against 8.3 s. XLA flags: `--xla_backend_optimization_level=0` saves 1.8 s of
+compile and doubles the run; `--xla_llvm_disable_expensive_passes` saves nothing.
+`jax_persistent_cache_enable_xla_caches` only names XLA:GPU autotuning caches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
+import time
+
+WHATS = ("simulate", "gradient", "sweep")
+T1 = 10.0
+SWEEP_T1 = 10.0  # the noisy runs cost ~2 s each here; n = 4 in one chunk
+TARGET_COLD_S, TARGET_WARM_S = 10.0, 2.0  # simulate + gradient, first calls
+
+EVENTS = {
+    "/jax/core/compile/jaxpr_trace_duration": "trace",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+    "/jax/core/compile/backend_compile_duration": "backend",
+    "/jax/compilation_cache/cache_retrieval_time_sec": "retrieval",
+}
+
+
+def record(name, gdsmc_s, baseline, baseline_s, n=1, notes=""):
+    """run.py's record format."""
+    return {
+        "name": name,
+        "gdsmc_s": gdsmc_s,
+        "baseline": baseline,
+        "baseline_s": baseline_s,
+        "ratio": baseline_s / gdsmc_s,
+        "n": n,
+        "notes": notes,
+    }
+
+
+# --- worker: one fresh process, one WHAT --------------------------------------------------
+
+
+class _Events:
+    """Sums of JAX's compile-phase durations (and cache hits/misses), per phase label."""
+
+    def __init__(self):
+        self.phase = "setup"
+        self.sums: dict = {}
+        self.programs: dict = {}  # backend seconds per program name, in the phase
+        self.cpu_start: dict = {}  # process CPU time at each open span, per event
+
+    def start(self, event, value, **kw):
+        # JAX records a span's start as a scalar event, then its duration on exit
+        if event in EVENTS:
+            self.cpu_start.setdefault(event, []).append(time.process_time())
+
+    def duration(self, event, secs, **kw):
+        key = EVENTS.get(event)
+        if key is None:
+            return
+        d = self.sums.setdefault(self.phase, {})
+        d[key] = d.get(key, 0.0) + secs
+        d["n_" + key] = d.get("n_" + key, 0) + 1
+        starts = self.cpu_start.get(event)
+        if starts:
+            d[key + "_cpu"] = d.get(key + "_cpu", 0.0) + time.process_time() - starts.pop()
+        if key == "backend":
+            progs = self.programs.setdefault(self.phase, {})
+            name = str(kw.get("fun_name", "?"))
+            progs[name] = progs.get(name, 0.0) + secs
+
+    def event(self, event, **kw):
+        if event.endswith("/cache_hits") or event.endswith("/cache_misses"):
+            d = self.sums.setdefault(self.phase, {})
+            k = event.rsplit("/", 1)[1]
+            d[k] = d.get(k, 0) + 1
+
+
+def _cache_files(cache):
+    return sum(1 for p in pathlib.Path(cache).rglob("*") if p.is_file())
+
+
+def worker(what: str, cache: str, sweep_t1: float = SWEEP_T1) -> dict:
+    t_start = time.perf_counter()
+    # as experiments/common.py::enable_compilation_cache: before equinox is imported
+    os.environ.setdefault("EQX_ON_ERROR", "nan")
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    import diffrax
+    import equinox as eqx
+    import jax.monitoring
+    import jax.numpy as jnp
+
+    import gdsmc
+
+    import_s = time.perf_counter() - t_start
+    ev = _Events()
+    jax.monitoring.register_event_duration_secs_listener(ev.duration)
+    jax.monitoring.register_event_listener(ev.event)
+    jax.monitoring.register_scalar_listener(ev.start)
+    files_before = _cache_files(cache)
+
+    t = time.perf_counter()
+    arm = gdsmc.ContinuumArm()
+    ref = gdsmc.default_step(arm)
+    ctrl = gdsmc.SlidingModeController(jnp.full(6, 5.0), jnp.asarray([50.0, 50, 50, 1, 1, 1]), 0.2)
+    if what == "simulate":
+
+        def call():
+            return gdsmc.simulate(arm, ctrl, ref, T1).q
+
+    elif what == "gradient":
+        cost = gdsmc.TrackingCost()
+
+        def loss(lam, Kg):
+            c = eqx.tree_at(lambda c: (c.lam, c.K), ctrl, (lam, Kg))
+            traj = gdsmc.simulate(arm, c, ref, T1, adjoint=diffrax.ForwardMode(), throw=False)
+            return cost(traj, ref)
+
+        fwd = eqx.filter_jit(lambda lam, Kg: jax.jacfwd(lambda p: loss(*p))((lam, Kg)))
+
+        def call():
+            return fwd(ctrl.lam, ctrl.K)
+
+    elif what == "sweep":
+
+        def call():
+            res = gdsmc.sweep(
+                arm,
+                ctrl,
+                ref,
+                sweep_t1,
+                n=4,
+                key=jax.random.key(2),
+                uncertainty=0.2,
+                noise_level=0.4,
+                chunk=4,
+            )
+            return res.metrics
+
+    else:
+        raise ValueError(f"unknown WHAT {what!r}; choose from {WHATS}")
+    jax.block_until_ready(ctrl.K)
+    build_s = time.perf_counter() - t
+
+    out = {"what": what, "import_s": import_s, "build_s": build_s}
+    for phase in ("first", "second"):
+        ev.phase = phase
+        t, c = time.perf_counter(), time.process_time()
+        jax.block_until_ready(call())
+        out[phase + "_s"] = time.perf_counter() - t
+        out[phase + "_cpu_s"] = time.process_time() - c
+    for phase in ("setup", "first", "second"):
+        out[phase] = ev.sums.get(phase, {})
+    progs = sorted(ev.programs.get("first", {}).items(), key=lambda kv: -kv[1])
+    out["top_programs"] = [[name, secs] for name, secs in progs[:3]]
+    f = out["first"]
+    out["other_s"] = (
+        out["first_s"] - out["second_s"] - sum(f.get(k, 0.0) for k in ("trace", "lower", "backend"))
+    )
+    out["other_cpu_s"] = (
+        out["first_cpu_s"]
+        - out["second_cpu_s"]
+        - sum(f.get(k + "_cpu", 0.0) for k in ("trace", "lower", "backend"))
+    )
+    out["cache_files_before"] = files_before
+    out["cache_files_after"] = _cache_files(cache)
+    out["eqx_on_error"] = os.environ.get("EQX_ON_ERROR")
+    out["sweep_t1"] = sweep_t1 if what == "sweep" else None
+    out["jax"] = jax.__version__
+    out["total_s"] = time.perf_counter() - t_start
+    return out
+
+
+# --- driver: cold then warm, per WHAT -------------------------------------------------------
+
+
+def run_worker(what: str, cache: str, sweep_t1: float = SWEEP_T1, timeout=1800) -> dict:
+    """One worker in a fresh process (it inherits the caller's CPU affinity)."""
+    cmd = [sys.executable, os.path.abspath(__file__), "--worker", what, "--cache", cache]
+    cmd += ["--sweep-t1", str(sweep_t1)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    if proc.returncode != 0:
+        raise RuntimeError(f"worker {what} failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _breakdown(w: dict) -> str:
+    """Wall seconds, CPU seconds in brackets (the process is single-core pinned by its
+    caller, so CPU time is what the wall would be on an idle core)."""
+    f = w["first"]
+    hits, misses = f.get("cache_hits", 0), f.get("cache_misses", 0)
+
+    def part(k):
+        return f"{f.get(k, 0.0):.2f} [{f.get(k + '_cpu', 0.0):.2f}]"
+
+    return (
+        f"first {w['first_s']:.2f} [{w['first_cpu_s']:.2f}] s = trace {part('trace')} "
+        f"({f.get('n_trace', 0)} jaxprs) + lower {part('lower')} + backend "
+        f"{part('backend')} ({f.get('n_backend', 0)} programs, {hits} cache hits, "
+        f"{misses} misses, read {f.get('retrieval', 0):.2f}) + run {w['second_s']:.2f} "
+        f"[{w['second_cpu_s']:.2f}] + other {w['other_s']:.2f} "
+        f"[{w['other_cpu_s']:.2f}]"
+    )
+
+
+def compile_records(quick: bool = False) -> list[dict]:
+    """The `compile` records: per WHAT (simulate, gradient, sweep) one fresh temporary cache
+    directory, a cold worker then a warm one; baseline_s = cold first call, gdsmc_s = warm
+    first call (ratio = cold / warm), the breakdown in the notes; a last `compile` record
+    sums simulate + gradient against the targets (< 10 s cold, < 2 s warm).
+
+    `quick` shortens the sweep's horizon (2 s instead of 10 s); the compiled programs
+    are the same size, only the run is shorter.
+    """
+    sweep_t1 = 2.0 if quick else SWEEP_T1
+    records, runs = [], {}
+    for what in WHATS:
+        with tempfile.TemporaryDirectory(prefix=f"gdsmc-compile-{what}-") as cache:
+            cold = run_worker(what, cache, sweep_t1)
+            warm = run_worker(what, cache, sweep_t1)
+        runs[what] = (cold, warm)
+        extra = ""
+        if what == "sweep":
+            extra = (
+                f"; sweep n=4, chunk=4, t1={sweep_t1:g} s, its first call includes the "
+                "noise-free simulate of relative_noise"
+            )
+        records.append(
+            record(
+                "compile",
+                warm["first_s"],
+                "cold-cache",
+                cold["first_s"],
+                1,
+                f"{what}: first call, warm cache (gdsmc_s) vs empty cache (baseline_s). "
+                f"cold: {_breakdown(cold)}; warm: {_breakdown(warm)}; "
+                f"{cold['cache_files_after']} cache files; import {cold['import_s']:.1f} s "
+                f"(not counted){extra}",
+            )
+        )
+        print(records[-1], flush=True)
+    sg = ("simulate", "gradient")
+    cold_sg, warm_sg = (sum(runs[w][i]["first_s"] for w in sg) for i in (0, 1))
+    cold_cpu, warm_cpu = (sum(runs[w][i]["first_cpu_s"] for w in sg) for i in (0, 1))
+    trace_cpu = sum(runs[w][1]["first"].get("trace_cpu", 0.0) for w in sg)
+
+    def verdict(s, target):
+        return "met" if s < target else "NOT met"
+
+    records.append(
+        record(
+            "compile",
+            warm_sg,
+            "cold-cache",
+            cold_sg,
+            2,
+            f"simulate + gradient first calls (separate processes), wall [CPU]: cold "
+            f"{cold_sg:.1f} [{cold_cpu:.1f}] s (target < {TARGET_COLD_S:g} s: "
+            f"{verdict(cold_sg, TARGET_COLD_S)} [{verdict(cold_cpu, TARGET_COLD_S)}]), warm "
+            f"{warm_sg:.1f} [{warm_cpu:.1f}] s (target < {TARGET_WARM_S:g} s: "
+            f"{verdict(warm_sg, TARGET_WARM_S)} [{verdict(warm_cpu, TARGET_WARM_S)}]); of "
+            f"the warm CPU time {trace_cpu:.1f} s is JAX tracing, which the persistent "
+            "cache does not hold",
+        )
+    )
+    print(records[-1], flush=True)
+    return records
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--worker", choices=WHATS, help="run one measurement in this process")
+    parser.add_argument("--cache", help="the persistent cache directory (worker)")
+    parser.add_argument("--sweep-t1", type=float, default=SWEEP_T1, help="sweep horizon [s]")
+    parser.add_argument("--quick", action="store_true", help="sweep over 2 s, not 10 s")
+    parser.add_argument("--json", type=pathlib.Path, help="write the records here")
+    args = parser.parse_args(argv)
+    if args.worker:
+        if not args.cache:
+            parser.error("--worker needs --cache DIR")
+        print(json.dumps(worker(args.worker, args.cache, args.sweep_t1)), flush=True)
+        return
+    records = compile_records(quick=args.quick)
+    print(f"\n{'record':<10} {'gdsmc s':>9} {'baseline s':>11} {'ratio':>7}  what")
+    for r in records:
+        print(
+            f"{r['name']:<10} {r['gdsmc_s']:9.2f} {r['baseline_s']:11.2f} {r['ratio']:7.2f}  "
+            f"{r['notes'].split(':')[0]}"
+        )
+    if args.json:
+        args.json.write_text(json.dumps({"records": records}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

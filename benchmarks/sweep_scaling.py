@@ -1,0 +1,104 @@
+"""Sweep throughput against n and the device count, each configuration in a fresh process.
+
+    python benchmarks/sweep_scaling.py [--quick]
+
+The device count of a CPU process is fixed when XLA starts (`--xla_force_host_platform_
+device_count`), so every device count runs in its own subprocess (`--worker`). Within a
+process the sample counts run in increasing order after one compile; the peak resident
+memory after each shows whether memory stays bounded by the chunk as n grows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+LAM, K, PHI = 5.0, (50.0, 50, 50, 1, 1, 1), 0.2
+
+
+def worker(t1: float, ns: list[int], chunk: int) -> dict:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    import gdsmc
+
+    arm = gdsmc.ContinuumArm()
+    ref = gdsmc.default_step(arm)
+    ctrl = gdsmc.SlidingModeController(jnp.full(6, LAM), jnp.asarray(K), PHI)
+    kw = {"key": jax.random.key(2), "uncertainty": 0.2, "noise_level": 0.4, "chunk": chunk}
+    start = time.perf_counter()
+    gdsmc.sweep(arm, ctrl, ref, t1, n=chunk, **kw)  # compile (and run one chunk)
+    first = time.perf_counter() - start
+    runs = []
+    for n in ns:
+        start = time.perf_counter()
+        res = gdsmc.sweep(arm, ctrl, ref, t1, n=n, **kw)
+        seconds = time.perf_counter() - start
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # MiB on Linux
+        runs.append({"n": n, "s": seconds, "failed": res.n_failed, "peak_rss_mib": rss})
+    return {"devices": len(jax.devices()), "first_call_s": first, "runs": runs}
+
+
+def run_worker(devices: int, t1: float, ns: list[int], chunk: int) -> dict:
+    env = dict(os.environ)
+    flag = f"--xla_force_host_platform_device_count={devices}"
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + flag).strip()
+    args = [sys.executable, __file__, "--worker", "--t1", str(t1), "--chunk", str(chunk)]
+    args += ["--ns", ",".join(map(str, ns))]
+    out = subprocess.run(args, env=env, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def scaling_records(quick: bool = False, devices=(1, 2)) -> list[dict]:
+    """`sweep_scaling` records: seconds per noisy trajectory (40% noise, ±20% arms) for
+    each n and device count; baseline: the same n on one device (ratio = speed-up)."""
+    t1, ns, chunk = (0.5, [32, 128], 32) if quick else (1.0, [100, 1000], 64)
+    by_devices = {d: run_worker(d, t1, ns, chunk) for d in devices}
+    one = {r["n"]: r["s"] for r in by_devices[devices[0]]["runs"]}
+    records = []
+    for d, res in by_devices.items():
+        rss = [f"{r['peak_rss_mib']:.0f}" for r in res["runs"]]
+        for r in res["runs"]:
+            n = r["n"]
+            padded = -(-n // chunk) * chunk
+            records.append(
+                {
+                    "name": "sweep_scaling",
+                    "gdsmc_s": r["s"] / n,
+                    "baseline": f"{devices[0]}-device",
+                    "baseline_s": one[n] / n,
+                    "ratio": one[n] / r["s"],
+                    "n": n,
+                    "notes": f"{d} device(s); {t1:g} s noisy trajectories, seconds per "
+                    f"trajectory; chunk {chunk} ({padded} computed); {r['failed']} failed; "
+                    f"first call (compile + one chunk) {res['first_call_s']:.1f} s; peak "
+                    f"RSS after each n ({', '.join(map(str, ns))}): {', '.join(rss)} MiB",
+                }
+            )
+    return records
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--t1", type=float, default=1.0, help=argparse.SUPPRESS)
+    parser.add_argument("--ns", default="100", help=argparse.SUPPRESS)
+    parser.add_argument("--chunk", type=int, default=64, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.worker:
+        print(json.dumps(worker(args.t1, [int(n) for n in args.ns.split(",")], args.chunk)))
+        return
+    for r in scaling_records(args.quick):
+        print(r)
+
+
+if __name__ == "__main__":
+    main()
