@@ -51,12 +51,33 @@ class RK4(diffrax.AbstractERK):
         return 4
 
 
-class _HeldRK4(RK4):
-    """RK4 with the control sampled at the start of each step and held over it."""
+class _Held(eqx.Module):
+    """What a `FixedStep` step holds constant over the step (None: evaluated per stage)."""
+
+    F: Array | None = None  # the control, sampled at the step's start (zero-order hold)
+    d: Array | None = None  # a sampled (piecewise-constant) disturbance: its step's sample
+    n: Array | None = None  # a sampled measurement noise: its step's sample
+
+
+def _sampled(signal) -> bool:
+    """A zero-order-hold signal (such as `BandLimitedWhiteNoise`): constant between
+    multiples of its `sample_time`."""
+    return signal is not None and hasattr(signal, "sample_time")
+
+
+class _FixedRK4(RK4):
+    """RK4 for `FixedStep`: sampled noise held at its value inside the step (read at the
+    step's midpoint, so a step that ends on a jump does not see the next sample in its
+    last stage: that would make RK4 first order), and optionally the control too."""
+
+    hold: bool = eqx.field(static=True, default=True)
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        held = args.law(t0, y0)[0]  # args is the ClosedLoop
-        return super().step(terms, t0, t1, y0, held, solver_state, made_jump)
+        loop, mid = args, 0.5 * (t0 + t1)  # args is the ClosedLoop
+        d = loop.disturbance(mid) if _sampled(loop.disturbance) else None
+        n = loop.measurement(mid) if _sampled(loop.measurement) else None
+        F = loop.law(t0, y0, n)[0] if self.hold else None
+        return super().step(terms, t0, t1, y0, _Held(F, d, n), solver_state, made_jump)
 
 
 class FixedStep(eqx.Module):
@@ -74,9 +95,15 @@ class FixedStep(eqx.Module):
 
     Explicit RK4 is stable only for |dt λ| < 2.78 over the closed loop's eigenvalues λ.
     The SMC's boundary layer makes the loop stiff: with the experiments' gains (K_θ = 1,
-    φ = 0.2) the loop at the target has λ ≈ -20000/s, so dt must be below ~0.14 ms; at
-    1 ms that mode is unstable and the tanh saturation turns it into numerical chattering
-    (a wrong answer, not a failed solve). The adaptive default solvers have no such limit.
+    φ = 0.2) the loop at the target has λ ≈ -20000/s, so dt must be below ~0.14 ms. At
+    1 ms that mode is unstable and the tanh saturation bounds it into a wrong answer, not
+    a failed solve: θ3 stalls 0.06 rad off target, the tanh changing sign between RK4's
+    stages so that their increments cancel. The adaptive default solvers have no such
+    limit.
+
+    Sampled noise (a disturbance or measurement with a `sample_time`, such as
+    `BandLimitedWhiteNoise`) is held at its value inside each step, so `dt` must divide
+    the sample time: then no step straddles a jump and RK4 keeps its 4th order.
     """
 
     dt: float = eqx.field(static=True)
@@ -122,10 +149,13 @@ class ClosedLoop(eqx.Module):
     disturbance: eqx.Module | None = None
     measurement: eqx.Module | None = None
 
-    def law(self, t, y):
-        """(F, u, S, e) at time t and state y, as the controller sees it."""
+    def law(self, t, y, noise=None):
+        """(F, u, S, e) at time t and state y, as the controller sees it (`noise`: the
+        measurement noise's value, if already known)."""
         q, qd, z = y
-        q_meas = q if self.measurement is None else q + self.measurement(t)
+        if noise is None and self.measurement is not None:
+            noise = self.measurement(t)
+        q_meas = q if noise is None else q + noise
         q_d, qd_d, qdd_d = self.reference(t)
         c = self.controller
         m = self.plant if self.model is None else self.model
@@ -143,12 +173,12 @@ class ClosedLoop(eqx.Module):
     def vector_field(self, t, y, args):
         """(q̇, q̈, e): the closed loop's right-hand side (what `__call__` jits)."""
         q, qd, _ = y
-        F, _, _, e = self.law(t, y)
-        if isinstance(args, jax.Array):  # _HeldRK4 passes the held control
-            F = args
+        held = args if isinstance(args, _Held) else _Held()  # FixedStep's held values
+        F, _, _, e = self.law(t, y, held.n)
+        F = F if held.F is None else held.F
         Q = self.plant.input_matrix(q) @ F
         if self.disturbance is not None:
-            Q = Q + self.disturbance(t)
+            Q = Q + (self.disturbance(t) if held.d is None else held.d)
         return qd, forward_dynamics(self.plant, q, qd, Q), e
 
 
@@ -178,8 +208,7 @@ def _jump_ts(loop: ClosedLoop, t1: float) -> list[float]:
 def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint):
     jumps = _jump_ts(loop, t1)
     if isinstance(solver, FixedStep):
-        ode_solver, args = (_HeldRK4(), loop) if solver.hold else (RK4(), None)
-        dt0 = solver.dt
+        ode_solver, dt0, args = _FixedRK4(hold=solver.hold), solver.dt, loop
         controller = diffrax.ConstantStepSize()
         max_steps = int(np.ceil(t1 / solver.dt)) + 1
         if isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint) and adjoint.checkpoints is None:
@@ -304,6 +333,15 @@ def simulate(
             )
         if np.any(np.diff(ts_np) < 0):
             raise ValueError("simulate: ts must be non-decreasing")
+    if isinstance(solver, FixedStep):
+        for name, signal in (("disturbance", disturbance), ("measurement", measurement)):
+            if _sampled(signal):
+                ratio = signal.sample_time / solver.dt
+                if abs(ratio - round(ratio)) > 1e-9 * ratio:
+                    raise ValueError(
+                        f"simulate: FixedStep.dt={solver.dt} must divide the {name}'s "
+                        f"sample_time={signal.sample_time} (a step must not straddle a jump)"
+                    )
     q0 = reference.q0 if q0 is None else jnp.asarray(q0)
     if not is_traced(q0) and not np.all(np.isfinite(np.asarray(q0))):
         raise ValueError(f"simulate: q0 must be finite, got {np.asarray(q0).tolist()}")

@@ -433,6 +433,35 @@ def test_rk4_outside_its_stability_region_is_wrong_not_failed():
     assert right < 1e-5
 
 
+def test_rk4_holds_sampled_noise_within_each_step(noise):
+    """Band-limited noise jumps at multiples of its sample time; FixedStep holds each
+    step's own sample (a step ending on a jump does not see the next one in its last
+    stage), so RK4 stays high order with noise: against an rtol 1e-10 run, halving dt
+    cuts the error > 10x (evaluating the noise per stage, right-continuous, gives first
+    order: 2x)."""
+    tight = gdsmc.simulate(ARM, smc(), REF, T1_NOISE, ts=TS_NOISE, disturbance=noise, **TIGHT)
+    errs = []
+    for dt in (5e-4, 2.5e-4):
+        got = gdsmc.simulate(
+            ARM,
+            smc(),
+            REF,
+            T1_NOISE,
+            ts=TS_NOISE,
+            disturbance=noise,
+            solver=gdsmc.FixedStep(dt, hold=False),
+        )
+        errs.append(float(np.abs(_np(got.q) - _np(tight.q)).max()))
+    print(f"\nnoisy RK4 max|q error|: dt 0.5 ms {errs[0]:.3g}, 0.25 ms {errs[1]:.3g}")
+    assert errs[0] / errs[1] > 10
+    assert errs[1] < 1e-5
+
+
+def test_fixed_step_must_divide_the_noise_sample_time(noise):
+    with pytest.raises(ValueError, match=r"FixedStep.dt=0.003 must divide the disturbance"):
+        gdsmc.simulate(ARM, smc(), REF, T1_NOISE, disturbance=noise, solver=gdsmc.FixedStep(3e-3))
+
+
 # --- 5. band-limited white noise ----------------------------------------------------------------
 
 
