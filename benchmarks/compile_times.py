@@ -254,12 +254,11 @@ def compile_records(quick: bool = False) -> list[dict]:
     first call (ratio = cold / warm), the breakdown in the notes; a last `compile` record
     sums simulate + gradient against the targets (< 10 s cold, < 2 s warm).
 
-    `quick` shortens the sweep's horizon (2 s instead of 10 s); the compiled programs
-    are the same size, only the run is shorter.
+    `quick`: simulate and the gradient only (the targets' pair).
     """
-    sweep_t1 = 2.0 if quick else SWEEP_T1
     records, runs = [], {}
-    for what in WHATS:
+    for what in WHATS[:2] if quick else WHATS:
+        sweep_t1 = SWEEP_T1
         with tempfile.TemporaryDirectory(prefix=f"gdsmc-compile-{what}-") as cache:
             cold = run_worker(what, cache, sweep_t1)
             warm = run_worker(what, cache, sweep_t1)
@@ -283,7 +282,6 @@ def compile_records(quick: bool = False) -> list[dict]:
                 f"(not counted){extra}",
             )
         )
-        print(records[-1], flush=True)
     sg = ("simulate", "gradient")
     cold_sg, warm_sg = (sum(runs[w][i]["first_s"] for w in sg) for i in (0, 1))
     cold_cpu, warm_cpu = (sum(runs[w][i]["first_cpu_s"] for w in sg) for i in (0, 1))
@@ -308,7 +306,6 @@ def compile_records(quick: bool = False) -> list[dict]:
             "cache does not hold",
         )
     )
-    print(records[-1], flush=True)
     return records
 
 
@@ -317,7 +314,7 @@ def main(argv=None):
     parser.add_argument("--worker", choices=WHATS, help="run one measurement in this process")
     parser.add_argument("--cache", help="the persistent cache directory (worker)")
     parser.add_argument("--sweep-t1", type=float, default=SWEEP_T1, help="sweep horizon [s]")
-    parser.add_argument("--quick", action="store_true", help="sweep over 2 s, not 10 s")
+    parser.add_argument("--quick", action="store_true", help="simulate and gradient only")
     parser.add_argument("--json", type=pathlib.Path, help="write the records here")
     args = parser.parse_args(argv)
     if args.worker:

@@ -28,15 +28,27 @@ import scipy  # noqa: E402
 from scipy.integrate import solve_ivp  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
+import compile_times  # noqa: E402
 import numpy_arm  # noqa: E402
+import sweep_scaling  # noqa: E402
+
+try:
+    import numba_arm  # noqa: E402
+except ImportError as err:  # numba is the `bench` extra, not a runtime dependency
+    raise SystemExit(f"benchmarks/run.py needs numba: pip install -e '.[bench]' ({err})") from err
 
 import gdsmc  # noqa: E402
+from gdsmc.simulate import DEFAULT_SAVE_POINTS, sample_condition  # noqa: E402
 
 T1 = 10.0
 LAM = np.full(6, 5.0)
 K = np.array([50.0, 50, 50, 1, 1, 1])  # the trial-and-error gains of experiments/
 PHI = 0.2
 RTOL, ATOL = 1e-6, 1e-8
+# numba-RK4 at the issue's 1 ms, and at 0.1 ms: with these gains the loop's fastest
+# eigenvalue is ~-20000/s, so 1 ms is outside RK4's stability region (a wrong answer,
+# see the notes' |q diff|); 0.1 ms is stable and as accurate as the adaptive solve.
+NUMBA_DTS = {"numba-RK4": 1e-3, "numba-RK4-0.1ms": 1e-4}
 
 
 def timed(fn, repeats):
@@ -81,6 +93,8 @@ def main(argv=None):
     records = []
 
     # forward, with and without noise
+    nominal = numba_arm.pack(arm.params)
+    no_noise = np.zeros((1, 6))
     for name, dist in (("forward", None), ("forward_disturbed", noise)):
         compile_s, g_s, tr = timed(
             lambda d=dist: gdsmc.simulate(arm, ctrl, ref, T1, disturbance=d), reps
@@ -88,7 +102,8 @@ def main(argv=None):
         steps = int(tr.stats["num_steps"])
         rejected = int(tr.stats["num_rejected_steps"])
         solver = type(gdsmc.default_solver(dist is not None)).__name__
-        np_noise = None
+        gd_notes = f"gdsmc {solver}: {steps} steps ({rejected} rejected), compile {compile_s:.1f} s"
+        np_noise, table, Ts = None, no_noise, 0.005
         if dist is not None:  # a numpy table of the same samples, held per sample time
             Ts = dist.sample_time
             table = np.asarray(jax.vmap(dist)(Ts * (np.arange(int(T1 / Ts) + 2) + 0.5)))
@@ -96,24 +111,47 @@ def main(argv=None):
             def np_noise(t, table=table, Ts=Ts):
                 return table[int(t / Ts + 1e-9)]
 
+        def q_err(q, tr=tr):
+            return float(np.abs(np.asarray(q) - np.asarray(tr.q)).max())
+
         rhs = numpy_arm.hand_closed_loop(hand, hand, LAM, K, PHI, qf, np_noise)
-        methods = ("LSODA",) if (dist is not None and args.quick) else ("RK45", "LSODA")
+        # --quick: noise-free LSODA only (RK45 takes ~40 s, the noisy solves ~100 s each)
+        methods = ("RK45", "LSODA") if not args.quick else ("LSODA",) * (dist is None)
         for method in methods:
             t = time.perf_counter()
             sol = solve_ivp(
                 rhs, (0, T1), y0, method=method, rtol=RTOL, atol=ATOL, t_eval=np.asarray(tr.ts)
             )
             s_s = time.perf_counter() - t
-            err = float(np.abs(sol.y[:6].T - np.asarray(tr.q)).max()) if sol.success else np.nan
+            err = q_err(sol.y[:6].T) if sol.success else np.nan
             records.append(
                 record(
                     name,
                     g_s,
                     f"scipy-{method}",
                     s_s,
-                    notes=f"gdsmc {solver}: {steps} steps ({rejected} rejected), compile "
-                    f"{compile_s:.1f} s; scipy: {sol.nfev} RHS calls, "
-                    f"success={sol.success}, max |q diff| {err:.1e}",
+                    notes=f"{gd_notes}; scipy: {sol.nfev} RHS calls, success={sol.success}, "
+                    f"max |q diff| {err:.1e}",
+                )
+            )
+            print(records[-1], flush=True)
+        for label, dt in NUMBA_DTS.items():
+            n_steps, every = round(T1 / dt), round(0.01 / dt)  # saved on gdsmc's 10 ms grid
+
+            def numba_run(dt=dt, n_steps=n_steps, every=every, table=table, Ts=Ts):
+                return numba_arm.rk4(
+                    nominal, nominal, LAM, K, PHI, qf, y0, dt, n_steps, table, Ts, every
+                )
+
+            c_s, n_s, ys = timed(numba_run, reps)
+            records.append(
+                record(
+                    name,
+                    g_s,
+                    label,
+                    n_s,
+                    notes=f"{gd_notes}; numba: fixed dt {dt:g} s, {4 * n_steps} RHS calls, "
+                    f"compile {c_s:.1f} s, max |q diff| {q_err(ys[:, :6]):.1e}",
                 )
             )
             print(records[-1], flush=True)
@@ -134,7 +172,7 @@ def main(argv=None):
         )
     )
     one = eqx.filter_jit(lambda lam, Kg: loss(lam, Kg, diffrax.RecursiveCheckpointAdjoint()))
-    grad_reps = 3 if args.quick else reps
+    grad_reps = reps
     c_fwd, s_fwd, _ = timed(lambda: fwd(ctrl.lam, ctrl.K), grad_reps)
     c_rev, s_rev, _ = timed(lambda: rev(ctrl.lam, ctrl.K), grad_reps)
     _, s_one, _ = timed(lambda: one(ctrl.lam, ctrl.K), reps)
@@ -198,51 +236,95 @@ def main(argv=None):
     for r in records[-5:]:
         print(r, flush=True)
 
-    # sweep: noisy 10 s trajectories per second (per-trajectory times: lower is faster)
-    n_sweep = 8 if args.quick else 64
-    kw = {
-        "n": n_sweep,
-        "key": jax.random.key(2),
-        "uncertainty": 0.2,
-        "noise_level": 0.4,
-        "chunk": n_sweep,
-    }
-    gdsmc.sweep(arm, ctrl, ref, T1, **kw)  # compile
-    t = time.perf_counter()
-    res = gdsmc.sweep(arm, ctrl, ref, T1, **kw)
-    sweep_s = (time.perf_counter() - t) / n_sweep
+    # sweep: noisy (40%), ±20%-perturbed 10 s trajectories; seconds per trajectory
+    n_sweep = 4 if args.quick else 64
+    key = jax.random.key(2)
+    kw = {"n": n_sweep, "key": key, "uncertainty": 0.2, "noise_level": 0.4, "chunk": n_sweep}
+    devices = len(jax.devices())
+
+    def sweep_s(**extra):
+        gdsmc.sweep(arm, ctrl, ref, T1, **kw, **extra)  # compile
+        t = time.perf_counter()
+        res = gdsmc.sweep(arm, ctrl, ref, T1, **kw, **extra)
+        return (time.perf_counter() - t) / n_sweep, res
+
+    adaptive_s, adaptive = sweep_s()
+    rk4_dt = NUMBA_DTS["numba-RK4-0.1ms"]
+    if not args.quick:  # on the adaptive sweep's grid: the metrics depend on the grid
+        grid = np.linspace(0.0, T1, DEFAULT_SAVE_POINTS)
+        rk4_s, rk4 = sweep_s(solver=gdsmc.FixedStep(rk4_dt, hold=False), ts=grid)
+    # the same samples, drawn as the sweep draws them, for the loops
+    conditions = [
+        sample_condition(arm, jax.random.fold_in(key, i), 0.2, noise.std, noise.sample_time)
+        for i in range(n_sweep)
+    ]
     loop_n = min(n_sweep, 4)
     t = time.perf_counter()
-    for i in range(loop_n):
-        kp, kn = jax.random.split(jax.random.fold_in(jax.random.key(2), i))
-        plant = gdsmc.ContinuumArm(arm.params.perturbed(kp, 0.2))
-        d = gdsmc.noise_for_std(noise.std, noise.sample_time, kn)
+    for plant, d in conditions[:loop_n]:
         jax.block_until_ready(gdsmc.simulate(plant, ctrl, ref, T1, model=arm, disturbance=d).q)
     loop_s = (time.perf_counter() - t) / loop_n
-    fd = next(r for r in records if r["name"] == "forward_disturbed")
-    devices = len(jax.devices())
-    records.append(
-        record(
-            "sweep",
-            sweep_s,
-            "loop-simulate",
-            loop_s,
-            n_sweep,
-            f"per trajectory; {devices} device(s); {res.n_failed} failed; loop "
-            f"of {loop_n} compiled simulate calls (first call excluded)",
+    Ts = noise.sample_time
+    mid = Ts * (np.arange(int(T1 / Ts) + 2) + 0.5)
+    tables = np.stack([np.asarray(jax.vmap(d)(mid)) for _, d in conditions])
+    plants = numba_arm.pack_many([p.params for p, _ in conditions])
+    numba_s = {}
+    for label, dt in NUMBA_DTS.items():
+        n_steps, every = round(T1 / dt), round(0.01 / dt)
+
+        def numba_loop(dt=dt, n_steps=n_steps, every=every):
+            return numba_arm.rk4_many(
+                plants, nominal, LAM, K, PHI, qf, y0, dt, n_steps, tables, Ts, every
+            )
+
+        _, numba_s[label], (_, numba_rms) = timed(numba_loop, 3)
+        numba_s[label] /= n_sweep
+        rel = np.abs(numba_rms / np.asarray(adaptive.metrics["rms_error"]) - 1).max()
+        numba_s[label + " notes"] = f"numba rms_error vs the adaptive sweep: max rel diff {rel:.1e}"
+
+    def rel_diff(name):
+        a, b = np.asarray(adaptive.metrics[name]), np.asarray(rk4.metrics[name])
+        return float(np.nanmax(np.abs(b / a - 1)))
+
+    common = f"per trajectory; n = {n_sweep}, one chunk; {devices} device(s)"
+    baselines = [
+        ("loop-simulate", loop_s, f"loop of {loop_n} compiled simulate calls"),
+        *[(k, numba_s[k], numba_s[k + " notes"] + "; one core") for k in NUMBA_DTS],
+    ]
+    lsoda_fd = [r for r in records if r["name"] == "forward_disturbed" and "LSODA" in r["baseline"]]
+    if lsoda_fd:
+        baselines.append(("scipy-LSODA-loop", lsoda_fd[0]["baseline_s"], "from forward_disturbed"))
+    for label, b_s, note in baselines:
+        records.append(
+            record(
+                "sweep",
+                adaptive_s,
+                label,
+                b_s,
+                n_sweep,
+                f"{common}; gdsmc adaptive (Tsit5, rtol 1e-6); {adaptive.n_failed} failed; {note}",
+            )
         )
-    )
-    records.append(
-        record(
-            "sweep",
-            sweep_s,
-            "scipy-LSODA-loop",
-            fd["baseline_s"],
-            n_sweep,
-            "per trajectory, from the forward_disturbed LSODA solve",
-        )
-    )
-    for r in records[-2:]:
+    n_rk4 = 0
+    if not args.quick:  # gdsmc's own RK4 at the step numba needs, on the same samples
+        n_rk4 = 2
+        diffs = ", ".join(f"{m} {rel_diff(m):.1e}" for m in ("rms_error", "overshoot_pct", "cost"))
+        for label, b_s, note in (
+            ("numba-RK4-0.1ms", numba_s["numba-RK4-0.1ms"], "the same algorithm and step"),
+            ("gdsmc-adaptive", adaptive_s, "the default sweep above"),
+        ):
+            records.append(
+                record(
+                    "sweep_rk4",
+                    rk4_s,
+                    label,
+                    b_s,
+                    n_sweep,
+                    f"{common}; gdsmc.sweep(solver=FixedStep({rk4_dt:g}, hold=False)); "
+                    f"{rk4.n_failed} failed; max rel diff of its metrics from the adaptive sweep: "
+                    f"{diffs}; {note}",
+                )
+            )
+    for r in records[-(len(baselines) + n_rk4) :]:
         print(r, flush=True)
 
     # controller_step: one jitted SMC call (a 1 kHz loop has 1000 µs) against numpy
@@ -276,7 +358,7 @@ def main(argv=None):
     print(records[-1], flush=True)
 
     # a whole tuning run, compilation included, against the same iterations with FD
-    steps = 5 if args.quick else 20
+    steps = 3 if args.quick else 20
     for mode in ("autodiff", "fd"):
         t = time.perf_counter()
         res = gdsmc.tune(arm, ctrl, ref, T1, steps=steps, gradient=mode, progress=False)
@@ -296,6 +378,12 @@ def main(argv=None):
                 )
             )
     print(records[-1], flush=True)
+
+    # first-call compile, cold and warm cache; sweep throughput against n and devices (each
+    # configuration in fresh processes: nothing left over in this one's caches)
+    for r in compile_times.compile_records(args.quick) + sweep_scaling.scaling_records(args.quick):
+        records.append(r)
+        print(r, flush=True)
 
     print(f"\n{'record':<18} {'baseline':<16} {'gdsmc s':>9} {'baseline s':>11} {'ratio':>8}")
     for r in records:

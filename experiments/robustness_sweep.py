@@ -237,27 +237,36 @@ def box_plots(cfg, arrays, path):
     import matplotlib.pyplot as plt
     import numpy as np
 
-    for metric, label, fname in (
-        ("rms_error", "RMS tracking error [m, rad]", "box_rms_error.png"),
-        ("overshoot_pct", "overshoot [%]", "box_overshoot.png"),
+    # Log scales: a controller's outliers can sit orders of magnitude above the others'
+    # boxes (overshoot includes 0, hence symlog, linear below 1%).
+    for metric, label, fname, scale in (
+        ("rms_error", "RMS tracking error [m, rad]", "box_rms_error.png", {"value": "log"}),
+        (
+            "overshoot_pct",
+            "overshoot [%]",
+            "box_overshoot.png",
+            {"value": "symlog", "linthresh": 1.0},
+        ),
     ):
         fig, axes = plt.subplots(
             1,
             len(cfg.sweep.levels),
-            figsize=(4 * len(cfg.sweep.levels), 4),
+            figsize=(4 * len(cfg.sweep.levels), 4.5),
             sharey=True,
             constrained_layout=True,
             squeeze=False,
         )
         for ax, level in zip(axes[0], cfg.sweep.levels, strict=True):
-            data = []
+            data, ticks = [], []
             for name in CONTROLLERS:
-                v = arrays[f"{name}/{level:g}/{metric}"][arrays[f"{name}/{level:g}/ok"]]
+                ok = arrays[f"{name}/{level:g}/ok"]
+                v = arrays[f"{name}/{level:g}/{metric}"][ok]
                 data.append(v[np.isfinite(v)])
+                ticks.append(f"{LABELS[name]}\n{int((~ok).sum())} failed")
             ax.boxplot(data, showfliers=True)
-            ax.set_xticks(
-                range(1, len(CONTROLLERS) + 1), [LABELS[n] for n in CONTROLLERS], rotation=15
-            )
+            ax.set_yscale(**scale)
+            ax.grid(True, which="major", axis="y", alpha=0.3)
+            ax.set_xticks(range(1, len(CONTROLLERS) + 1), ticks, rotation=15)
             ax.set_title(f"noise level {level:g}")
         axes[0][0].set_ylabel(label)
         fig.suptitle(f"{label}: {cfg.sweep.n} perturbed arms (±{100 * cfg.sweep.uncertainty:g}%)")

@@ -373,7 +373,10 @@ def _raise_if_failed(traj: Trajectory, max_steps, divergence) -> Trajectory:
     ts = np.asarray(traj.ts)
     last = ts[finite][-1] if finite.any() else ts[0]
     nxt = ts[min(int(finite.sum()), ts.size - 1)]
-    when = f"between t={last:.6g} s and t={nxt:.6g} s"
+    # after a divergence event diffrax saves t = inf past the stop
+    when = (
+        f"between t={last:.6g} s and t={nxt:.6g} s" if np.isfinite(nxt) else f"after t={last:.6g} s"
+    )
     if traj.result == diffrax.RESULTS.max_steps_reached:
         why = f"hit max_steps={max_steps} {when}"
     elif traj.result == diffrax.RESULTS.event_occurred:
