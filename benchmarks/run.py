@@ -157,6 +157,7 @@ def main(argv=None):
             print(records[-1], flush=True)
 
     # gradient of the cost w.r.t. the 12 gains
+    n_before = len(records)
     cost = gdsmc.TrackingCost()
 
     def loss(lam, Kg, adjoint):
@@ -172,23 +173,23 @@ def main(argv=None):
         )
     )
     one = eqx.filter_jit(lambda lam, Kg: loss(lam, Kg, diffrax.RecursiveCheckpointAdjoint()))
-    grad_reps = reps
-    c_fwd, s_fwd, _ = timed(lambda: fwd(ctrl.lam, ctrl.K), grad_reps)
-    c_rev, s_rev, _ = timed(lambda: rev(ctrl.lam, ctrl.K), grad_reps)
+    # gdsmc_s: forward mode, the default of tune(gradient="autodiff")
+    c_fwd, s_fwd, _ = timed(lambda: fwd(ctrl.lam, ctrl.K), reps)
     _, s_one, _ = timed(lambda: one(ctrl.lam, ctrl.K), reps)
-    best, best_s = ("forward", s_fwd) if s_fwd <= s_rev else ("reverse", s_rev)
-    other = "reverse" if best == "forward" else "forward"
-    records.append(
-        record(
-            "gradient",
-            best_s,
-            f"{other}-mode",
-            max(s_fwd, s_rev),
-            12,
-            f"forward {s_fwd:.3f} s (compile {c_fwd:.0f} s), reverse {s_rev:.3f} s "
-            f"(compile {c_rev:.0f} s)",
+    best_s = s_fwd
+    if not args.quick:  # reverse mode compiles for ~35 s: full run only
+        c_rev, s_rev, _ = timed(lambda: rev(ctrl.lam, ctrl.K), reps)
+        records.append(
+            record(
+                "gradient",
+                s_fwd,
+                "reverse-mode",
+                s_rev,
+                12,
+                f"forward mode {s_fwd:.3f} s (compile {c_fwd:.0f} s), reverse mode "
+                f"{s_rev:.3f} s (compile {c_rev:.0f} s)",
+            )
         )
-    )
     records.append(
         record(
             "gradient",
@@ -233,7 +234,7 @@ def main(argv=None):
                 "24 scipy RK45 solves, extrapolated from the single solve above",
             )
         )
-    for r in records[-5:]:
+    for r in records[n_before:]:
         print(r, flush=True)
 
     # sweep: noisy (40%), ±20%-perturbed 10 s trajectories; seconds per trajectory

@@ -59,7 +59,7 @@ def run_worker(devices: int, t1: float, ns: list[int], chunk: int) -> dict:
 def scaling_records(quick: bool = False, devices=(1, 2)) -> list[dict]:
     """`sweep_scaling` records: seconds per noisy trajectory (40% noise, ±20% arms) for
     each n and device count; baseline: the same n on one device (ratio = speed-up)."""
-    t1, ns, chunk = (0.5, [16, 64], 16) if quick else (1.0, [100, 1000], 64)
+    t1, ns, chunk = (0.25, [8, 32], 8) if quick else (1.0, [100, 1000], 64)
     by_devices = {d: run_worker(d, t1, ns, chunk) for d in devices}
     one = {r["n"]: r["s"] for r in by_devices[devices[0]]["runs"]}
     records = []

@@ -1,0 +1,86 @@
+"""Smoke test of experiments/robustness_sweep.py on a tiny config: what it writes, that its
+tables are the statistics of the samples it saved, and what bad input gets."""
+
+import json
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+import robustness_sweep  # noqa: E402
+
+# 3 samples in chunks of 2: the last chunk is padded, the padding must not leak out
+TINY = ["--sweep.n", "3", "--sweep.chunk", "2", "--sweep.levels", "0", "0.4",
+        "--reference.t1", "0.3", "--tuning.steps", "1", "--robust.batch", "1",
+        "--output.no-cache"]  # fmt: skip
+PLOTS = ("box_rms_error.png", "box_overshoot.png")
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    return robustness_sweep.main([*TINY, "--out", str(out)]), out
+
+
+def test_every_artifact_is_written(run):
+    _, out = run
+    for name in ("config.json", "summary.json", "results.md", "metrics.npz", *PLOTS):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    for name in PLOTS:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert [p.name for p in out.parent.iterdir()] == ["tiny"]  # atomic
+
+
+def test_summary_is_numpy_statistics_of_the_saved_samples(run):
+    _, out = run
+    summary = json.loads((out / "summary.json").read_text())["results"]
+    with np.load(out / "metrics.npz") as npz:
+        arrays = dict(npz)
+    table = (out / "results.md").read_text()
+    for name in robustness_sweep.CONTROLLERS:
+        assert set(summary[name]) == {"0", "0.4"}
+        for level, s in summary[name].items():
+            ok = arrays[f"{name}/{level}/ok"]
+            assert ok.shape == (3,) and s["n_ok"] + s["n_failed"] == 3
+            assert s["n_failed"] == int((~ok).sum())
+            for metric in ("rms_error", "overshoot_pct", "cost"):
+                v = arrays[f"{name}/{level}/{metric}"]
+                assert v.shape == (3,)
+                assert np.all(np.isnan(v[~ok]))  # failed samples are NaN, never numbers
+                good = v[ok & np.isfinite(v)]
+                if good.size:
+                    p5, p50, p95 = np.percentile(good, [5, 50, 95])
+                    np.testing.assert_allclose(
+                        [s[metric]["mean"], s[metric]["p5"], s[metric]["p50"], s[metric]["p95"]],
+                        [good.mean(), p5, p50, p95],
+                        rtol=1e-12,
+                    )
+            r = s["rms_error"]
+            row = f"| {robustness_sweep.LABELS[name]} | {level} | {s['n_failed']} / 3 | "
+            assert row + f"{r['p50']:.3g} [{r['p5']:.3g}, {r['p95']:.3g}]" in table
+
+
+def test_existing_out_is_refused_unless_overwrite(run):
+    _, out = run
+    before = (out / "summary.json").read_text()
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        robustness_sweep.main([*TINY, "--out", str(out)])
+    assert (out / "summary.json").read_text() == before
+
+
+@pytest.mark.parametrize(
+    "args, field",
+    [
+        (["--sweep.n", "0"], "sweep.n"),
+        (["--sweep.levels", "0", "-0.2"], "sweep.levels"),
+        (["--sweep.uncertainty", "1.0"], "sweep.uncertainty"),
+        (["--robust.batch", "0"], "robust.batch"),
+        (["--controller.phi", "0"], "controller.phi"),
+    ],
+)
+def test_bad_config_values_fail_before_compiling(args, field, tmp_path):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        robustness_sweep.main([*args, "--out", str(tmp_path / "x")])
+    assert not (tmp_path / "x").exists()
