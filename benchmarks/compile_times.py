@@ -52,6 +52,8 @@ import sys
 import tempfile
 import time
 
+from records import record
+
 WHATS = ("simulate", "gradient", "sweep")
 T1 = 10.0
 SWEEP_T1 = 10.0  # the noisy runs cost ~2 s each here; n = 4 in one chunk
@@ -63,19 +65,6 @@ EVENTS = {
     "/jax/core/compile/backend_compile_duration": "backend",
     "/jax/compilation_cache/cache_retrieval_time_sec": "retrieval",
 }
-
-
-def record(name, gdsmc_s, baseline, baseline_s, n=1, notes=""):
-    """run.py's record format."""
-    return {
-        "name": name,
-        "gdsmc_s": gdsmc_s,
-        "baseline": baseline,
-        "baseline_s": baseline_s,
-        "ratio": baseline_s / gdsmc_s,
-        "n": n,
-        "notes": notes,
-    }
 
 
 # --- worker: one fresh process, one WHAT --------------------------------------------------

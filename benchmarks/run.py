@@ -31,6 +31,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 import compile_times  # noqa: E402
 import numpy_arm  # noqa: E402
 import sweep_scaling  # noqa: E402
+from records import record  # noqa: E402
 
 try:
     import numba_arm  # noqa: E402
@@ -64,23 +65,34 @@ def timed(fn, repeats):
     return first, statistics.median(times), out
 
 
-def record(name, gdsmc_s, baseline, baseline_s, n=1, notes=""):
-    return {
-        "name": name,
-        "gdsmc_s": gdsmc_s,
-        "baseline": baseline,
-        "baseline_s": baseline_s,
-        "ratio": baseline_s / gdsmc_s,
-        "n": n,
-        "notes": notes,
-    }
+def markdown(results) -> str:
+    """The records as benchmarks/README.md's table."""
+    rows = ["| record | baseline | gdsmc s | baseline s | ratio | n | notes |"]
+    rows.append("|---|---|---|---|---|---|---|")
+    for r in results["records"]:
+        notes = r["notes"].replace("|", "\\|")
+        rows.append(
+            f"| {r['name']} | {r['baseline']} | {r['gdsmc_s']:.4g} | {r['baseline_s']:.4g} | "
+            f"{r['ratio']:.3g} | {r['n']} | {notes} |"
+        )
+    return "\n".join(rows)
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer repeats, skip RK45 FD")
+    parser.add_argument(
+        "--quick", action="store_true", help="under 4 min: no RK45, noisy scipy, reverse mode"
+    )
     parser.add_argument("--json", type=pathlib.Path, help="write the records here")
+    parser.add_argument(
+        "--markdown",
+        type=pathlib.Path,
+        help="print the records of this JSON as a table, run nothing",
+    )
     args = parser.parse_args(argv)
+    if args.markdown:
+        print(markdown(json.loads(args.markdown.read_text())))
+        return
     reps = 5
 
     arm = gdsmc.ContinuumArm()

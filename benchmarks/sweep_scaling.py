@@ -1,6 +1,7 @@
 """Sweep throughput against n and the device count, each configuration in a fresh process.
 
     python benchmarks/sweep_scaling.py [--quick]
+    python benchmarks/sweep_scaling.py --memory    (n = 100,000 over a short horizon)
 
 The device count of a CPU process is fixed when XLA starts (`--xla_force_host_platform_
 device_count`), so every device count runs in its own subprocess (`--worker`). Within a
@@ -17,6 +18,8 @@ import resource
 import subprocess
 import sys
 import time
+
+from records import record
 
 LAM, K, PHI = 5.0, (50.0, 50, 50, 1, 1, 1), 0.2
 
@@ -69,25 +72,44 @@ def scaling_records(quick: bool = False, devices=(1, 2)) -> list[dict]:
             n = r["n"]
             padded = -(-n // chunk) * chunk
             records.append(
-                {
-                    "name": "sweep_scaling",
-                    "gdsmc_s": r["s"] / n,
-                    "baseline": f"{devices[0]}-device",
-                    "baseline_s": one[n] / n,
-                    "ratio": one[n] / r["s"],
-                    "n": n,
-                    "notes": f"{d} device(s); {t1:g} s noisy trajectories, seconds per "
-                    f"trajectory; chunk {chunk} ({padded} computed); {r['failed']} failed; "
-                    f"first call (compile + one chunk) {res['first_call_s']:.1f} s; peak "
-                    f"RSS after each n ({', '.join(map(str, ns))}): {', '.join(rss)} MiB",
-                }
+                record(
+                    "sweep_scaling",
+                    r["s"] / n,
+                    f"{devices[0]}-device",
+                    one[n] / n,
+                    n,
+                    f"{d} device(s); {t1:g} s noisy trajectories, seconds per trajectory; chunk "
+                    f"{chunk} ({padded} computed); {r['failed']} failed; first call (compile + "
+                    f"one chunk) {res['first_call_s']:.1f} s; peak RSS after each n "
+                    f"({', '.join(map(str, ns))}): {', '.join(rss)} MiB",
+                )
             )
     return records
+
+
+def memory_record(n: int = 100_000, chunk: int = 256, t1: float = 0.02) -> dict:
+    """`sweep_memory`: peak resident memory of one process sweeping n = 1,000, then `n`
+    noisy samples over a short horizon (memory does not depend on the horizon: a chunk
+    saves the same 1001-point grid whatever t1). Bounded memory means the two peaks are
+    equal; baseline_s/gdsmc_s here are MiB, not seconds."""
+    res = run_worker(1, t1, [1000, n], chunk)
+    (small, big) = res["runs"]
+    return record(
+        "sweep_memory",
+        big["peak_rss_mib"],
+        "n=1000 peak RSS",
+        small["peak_rss_mib"],
+        n,
+        f"MiB, not seconds: peak RSS after n = 1,000 {small['peak_rss_mib']:.0f} MiB, after "
+        f"n = {n:,} {big['peak_rss_mib']:.0f} MiB ({t1:g} s noisy runs, chunk {chunk}, "
+        f"{big['s']:.0f} s, {big['failed']} failed)",
+    )
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--memory", action="store_true", help="only the n = 100,000 check")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--t1", type=float, default=1.0, help=argparse.SUPPRESS)
     parser.add_argument("--ns", default="100", help=argparse.SUPPRESS)
@@ -95,6 +117,9 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(args.t1, [int(n) for n in args.ns.split(",")], args.chunk)))
+        return
+    if args.memory:
+        print(memory_record())
         return
     for r in scaling_records(args.quick):
         print(r)

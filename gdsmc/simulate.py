@@ -252,14 +252,19 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
 
 
 def default_solver(noisy: bool = False) -> diffrax.AbstractSolver:
-    """The solver `simulate` uses when given none, as measured on the default step test.
+    """The solver `simulate` uses when given none, as measured on the default step test
+    (`benchmarks/`; 10 s, rtol 1e-6, atol 1e-8, the experiments' gains).
 
-    Without noise the closed loop is stiff and smooth (eigenvalues to -2000/s and beyond):
-    the L-stable implicit `Kvaerno3` takes ~500 steps over 10 s where `Tsit5` takes ~7000
-    (and `Kvaerno5` rejects half its steps), and is the fastest. With a band-limited noise
-    disturbance every sample time restarts a fast transient that the tolerances must
-    resolve, so accuracy, not stability, sets the step; there the explicit `Tsit5`, with a
-    cheaper step and fewer of them, is the fastest. `benchmarks/` measures both.
+    Without noise the closed loop is stiff and smooth (an eigenvalue near -20000/s at the
+    target: the switching gain over the rod inertia): the L-stable implicit `Kvaerno3`
+    takes ~740 steps (0.17 s), `Tsit5` ~70,000. `diffrax.Kvaerno5()` takes ~350 (20%
+    rejected) and is 1.6x faster (gradients 1.2x); it is not the default yet because on
+    one wildly chattering sweep sample it made the 1- and 2-device chattering index
+    differ by 6e-7 where Kvaerno3 differs by 5e-11, which is not understood. With
+    band-limited noise every sample time kicks the stiff mode and the implicit solvers'
+    error estimates chase each transient (Kvaerno3 484,000 steps, Kvaerno5 247,000); the
+    explicit `Tsit5` runs at its stability limit (~100,000 cheap steps, more accurate
+    than asked) and is 20-35x faster.
     """
     return diffrax.Tsit5() if noisy else diffrax.Kvaerno3()
 

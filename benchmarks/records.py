@@ -1,0 +1,14 @@
+"""The record format of every benchmark (run.py, compile_times.py, sweep_scaling.py)."""
+
+
+def record(name, gdsmc_s, baseline, baseline_s, n=1, notes=""):
+    """One comparison: ratio = baseline_s / gdsmc_s (> 1: gdsmc is faster)."""
+    return {
+        "name": name,
+        "gdsmc_s": gdsmc_s,
+        "baseline": baseline,
+        "baseline_s": baseline_s,
+        "ratio": baseline_s / gdsmc_s,
+        "n": n,
+        "notes": notes,
+    }
