@@ -259,8 +259,9 @@ def default_solver(noisy: bool = False) -> diffrax.AbstractSolver:
     target: the switching gain over the rod inertia): the L-stable implicit `Kvaerno3`
     takes ~740 steps (0.17 s), `Tsit5` ~70,000. `diffrax.Kvaerno5()` takes ~350 (20%
     rejected) and is 1.6x faster (gradients 1.2x); it is not the default yet because on
-    one wildly chattering sweep sample it made the 1- and 2-device chattering index
-    differ by 6e-7 where Kvaerno3 differs by 5e-11, which is not understood. With
+    one wildly chattering sweep sample (probably diverging, slower than the divergence
+    check) it made the 1- and 2-device chattering index differ by 6e-7 where Kvaerno3
+    differs by 5e-11, and that is not yet understood. With
     band-limited noise every sample time kicks the stiff mode and the implicit solvers'
     error estimates chase each transient (Kvaerno3 484,000 steps, Kvaerno5 247,000); the
     explicit `Tsit5` runs at its stability limit (~100,000 cheap steps, more accurate

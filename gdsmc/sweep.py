@@ -177,6 +177,11 @@ def sweep(
     - `devices`: the devices to shard over (default all of `jax.devices()`).
     - `distributed`: call `jax.distributed.initialize()` first (multi-host).
     - `progress`: True for a tqdm bar per chunk, or a callable `(done, n)`.
+    - extra keywords go to `simulate` (`solver`, `rtol`, `ts`, ...): the default solver is
+      adaptive; `solver=FixedStep(dt, hold=False)` is ~2x faster here but only right for
+      dt·|λ| < 2.78 over the loop's eigenvalues (0.1 ms with the experiments' gains, not
+      1 ms: see `FixedStep`), and its default `ts` is every step (pass the grid you want
+      the metrics on).
 
     **Returns:** a `SweepResult`.
     """
