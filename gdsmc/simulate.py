@@ -206,7 +206,6 @@ def _jump_ts(loop: ClosedLoop, t1: float) -> list[float]:
 
 @eqx.filter_jit
 def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint):
-    jumps = _jump_ts(loop, t1)
     if isinstance(solver, FixedStep):
         ode_solver, dt0, args = _FixedRK4(hold=solver.hold), solver.dt, loop
         controller = diffrax.ConstantStepSize()
@@ -225,6 +224,7 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
         # 3-7% at equal or lower cost (measured on the default step test, with and without
         # noise).
         controller = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3)
+        jumps = _jump_ts(loop, t1)  # a fixed step holds sampled noise instead
         if jumps:
             jump_ts = jnp.asarray(jumps, dtype=ts.dtype)
             controller = diffrax.ClipStepSizeController(controller, jump_ts=jump_ts)
@@ -425,6 +425,16 @@ def relative_noise(
     traj = simulate(plant, controller, reference, t1, **simulate_kwargs)
     rms = jnp.sqrt(jnp.mean(traj.u**2, axis=0))
     return noise_for_std(level * rms, sample_time, key)
+
+
+def relative_noise_std(plant, controller, reference, t1, level, sample_time, **simulate_kwargs):
+    """The per-channel std of `relative_noise` at `level` (None: no noise, None): the
+    `noise_std` that `sample_condition` draws each Monte-Carlo sample's noise with."""
+    if level is None:
+        return None
+    return relative_noise(
+        plant, controller, reference, t1, level=level, sample_time=sample_time, **simulate_kwargs
+    ).std
 
 
 def sample_condition(

@@ -32,7 +32,7 @@ from .controllers import AbstractController
 from .cost import TrackingCost
 from .dynamics import ContinuumArm, Plant
 from .references import AbstractReference
-from .simulate import relative_noise, sample_condition, simulate
+from .simulate import relative_noise_std, sample_condition, simulate
 
 DEFAULT_METRICS = metrics_lib.HEADLINE_KEYS
 DEFAULT_CHUNK = 64
@@ -212,17 +212,9 @@ def sweep(
     chunk = -(-chunk // ndev) * ndev
     if uncertainty and model is None:
         model = plant
-    noise_std = None
-    if noise_level is not None:
-        noise_std = relative_noise(
-            plant,
-            controller,
-            reference,
-            t1,
-            level=noise_level,
-            sample_time=noise_sample_time,
-            **simulate_kwargs,
-        ).std
+    noise_std = relative_noise_std(
+        plant, controller, reference, t1, noise_level, noise_sample_time, **simulate_kwargs
+    )
     sampler = _Sampler(
         plant,
         controller,

@@ -31,7 +31,7 @@ from .controllers import AbstractController
 from .cost import TrackingCost
 from .dynamics import ContinuumArm, Plant
 from .references import AbstractReference
-from .simulate import relative_noise, sample_condition, simulate
+from .simulate import relative_noise_std, sample_condition, simulate
 
 GRADIENTS = ("autodiff", "forward", "reverse", "fd")
 # "autodiff" resolves to the mode benchmarks/run.py measures fastest for the 12 gains of
@@ -176,18 +176,16 @@ def tune(
     key = jax.random.key(0) if key is None else key
     optimizer = optax.sgd(DEFAULT_LEARNING_RATE) if optimizer is None else optimizer
 
-    noise_std = None
-    if noise_level is not None:
-        noise_std = relative_noise(
-            plant,
-            controller,
-            reference,
-            t1,
-            level=noise_level,
-            sample_time=noise_sample_time,
-            model=model,
-            **simulate_kwargs,
-        ).std
+    noise_std = relative_noise_std(
+        plant,
+        controller,
+        reference,
+        t1,
+        noise_level,
+        noise_sample_time,
+        model=model,
+        **simulate_kwargs,
+    )
 
     objective = _Objective(
         plant,
