@@ -39,6 +39,7 @@ def test_summary_is_numpy_statistics_of_the_saved_samples(run):
     with np.load(out / "metrics.npz") as npz:
         arrays = dict(npz)
     table = (out / "results.md").read_text()
+    compared = 0
     for name in robustness_sweep.CONTROLLERS:
         assert set(summary[name]) == {"0", "0.4"}
         for level, s in summary[name].items():
@@ -50,6 +51,7 @@ def test_summary_is_numpy_statistics_of_the_saved_samples(run):
                 assert v.shape == (3,)
                 assert np.all(np.isnan(v[~ok]))  # failed samples are NaN, never numbers
                 good = v[ok & np.isfinite(v)]
+                assert s[metric]["count"] == good.size
                 if good.size:
                     p5, p50, p95 = np.percentile(good, [5, 50, 95])
                     np.testing.assert_allclose(
@@ -57,9 +59,14 @@ def test_summary_is_numpy_statistics_of_the_saved_samples(run):
                         [good.mean(), p5, p50, p95],
                         rtol=1e-12,
                     )
+                    compared += 1
+                else:  # no ok sample: no statistic may pretend otherwise
+                    assert np.isnan(s[metric]["mean"]), (name, level, metric)
             r = s["rms_error"]
             row = f"| {robustness_sweep.LABELS[name]} | {level} | {s['n_failed']} / 3 | "
             assert row + f"{r['p50']:.3g} [{r['p5']:.3g}, {r['p95']:.3g}]" in table
+    # the trial-and-error SMC holds every tiny-config arm: the statistics were compared
+    assert compared >= 3 * len(summary["smc"]), compared
 
 
 def test_existing_out_is_refused_unless_overwrite(run):
