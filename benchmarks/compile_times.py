@@ -52,10 +52,10 @@ import sys
 import tempfile
 import time
 
+from problem import T1, forward_gradient, gain_cost, step_test
 from records import record
 
 WHATS = ("simulate", "gradient", "sweep")
-T1 = 10.0
 SWEEP_T1 = 10.0  # the noisy runs cost ~2 s each here; n = 4 in one chunk
 TARGET_COLD_S, TARGET_WARM_S = 10.0, 2.0  # simulate + gradient, first calls
 
@@ -119,10 +119,7 @@ def worker(what: str, cache: str, sweep_t1: float = SWEEP_T1) -> dict:
     jax.config.update("jax_enable_x64", True)
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    import diffrax
-    import equinox as eqx
     import jax.monitoring
-    import jax.numpy as jnp
 
     import gdsmc
 
@@ -134,23 +131,14 @@ def worker(what: str, cache: str, sweep_t1: float = SWEEP_T1) -> dict:
     files_before = _cache_files(cache)
 
     t = time.perf_counter()
-    arm = gdsmc.ContinuumArm()
-    ref = gdsmc.default_step(arm)
-    ctrl = gdsmc.SlidingModeController(jnp.full(6, 5.0), jnp.asarray([50.0, 50, 50, 1, 1, 1]), 0.2)
+    arm, ref, ctrl = step_test()
     if what == "simulate":
 
         def call():
             return gdsmc.simulate(arm, ctrl, ref, T1).q
 
     elif what == "gradient":
-        cost = gdsmc.TrackingCost()
-
-        def loss(lam, Kg):
-            c = eqx.tree_at(lambda c: (c.lam, c.K), ctrl, (lam, Kg))
-            traj = gdsmc.simulate(arm, c, ref, T1, adjoint=diffrax.ForwardMode(), throw=False)
-            return cost(traj, ref)
-
-        fwd = eqx.filter_jit(lambda lam, Kg: jax.jacfwd(lambda p: loss(*p))((lam, Kg)))
+        fwd = forward_gradient(gain_cost(arm, ref, ctrl, T1))
 
         def call():
             return fwd(ctrl.lam, ctrl.K)

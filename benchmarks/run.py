@@ -31,6 +31,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 import compile_times  # noqa: E402
 import numpy_arm  # noqa: E402
 import sweep_scaling  # noqa: E402
+from problem import LAM, PHI, T1, K, forward_gradient, gain_cost, step_test  # noqa: E402
 from records import record  # noqa: E402
 
 try:
@@ -41,10 +42,6 @@ except ImportError as err:  # numba is the `bench` extra, not a runtime dependen
 import gdsmc  # noqa: E402
 from gdsmc.simulate import DEFAULT_SAVE_POINTS, sample_condition  # noqa: E402
 
-T1 = 10.0
-LAM = np.full(6, 5.0)
-K = np.array([50.0, 50, 50, 1, 1, 1])  # the trial-and-error gains of experiments/
-PHI = 0.2
 RTOL, ATOL = 1e-6, 1e-8
 # numba-RK4 at the issue's 1 ms, and at 0.1 ms: with these gains the loop's fastest
 # eigenvalue is ~-20000/s, so 1 ms is outside RK4's stability region (a wrong answer,
@@ -78,6 +75,13 @@ def markdown(results) -> str:
     return "\n".join(rows)
 
 
+def noise_table(d, t1):
+    """The samples of band-limited noise `d` as a numpy table, row k = the sample held over
+    [k Ts, (k + 1) Ts): what the numpy and numba loops look the noise up in."""
+    Ts = d.sample_time
+    return np.asarray(jax.vmap(d)(Ts * (np.arange(int(t1 / Ts) + 2) + 0.5)))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -95,9 +99,7 @@ def main(argv=None):
         return
     reps = 5
 
-    arm = gdsmc.ContinuumArm()
-    ref = gdsmc.default_step(arm)
-    ctrl = gdsmc.SlidingModeController(jnp.asarray(LAM), jnp.asarray(K), PHI)
+    arm, ref, ctrl = step_test()
     noise = gdsmc.relative_noise(arm, ctrl, ref, T1, key=jax.random.key(1))
     hand = numpy_arm.HandArm(arm.params)
     q0, qf = np.asarray(ref.q0), np.asarray(ref.qf)
@@ -117,8 +119,7 @@ def main(argv=None):
         gd_notes = f"gdsmc {solver}: {steps} steps ({rejected} rejected), compile {compile_s:.1f} s"
         np_noise, table, Ts = None, no_noise, 0.005
         if dist is not None:  # a numpy table of the same samples, held per sample time
-            Ts = dist.sample_time
-            table = np.asarray(jax.vmap(dist)(Ts * (np.arange(int(T1 / Ts) + 2) + 0.5)))
+            Ts, table = dist.sample_time, noise_table(dist, T1)
 
             def np_noise(t, table=table, Ts=Ts):
                 return table[int(t / Ts + 1e-9)]
@@ -170,15 +171,8 @@ def main(argv=None):
 
     # gradient of the cost w.r.t. the 12 gains
     n_before = len(records)
-    cost = gdsmc.TrackingCost()
-
-    def loss(lam, Kg, adjoint):
-        c = eqx.tree_at(lambda c: (c.lam, c.K), ctrl, (lam, Kg))
-        return cost(gdsmc.simulate(arm, c, ref, T1, adjoint=adjoint, throw=False), ref)
-
-    fwd = eqx.filter_jit(
-        lambda lam, Kg: jax.jacfwd(lambda p: loss(*p, diffrax.ForwardMode()))((lam, Kg))
-    )
+    loss = gain_cost(arm, ref, ctrl)
+    fwd = forward_gradient(loss)
     rev = eqx.filter_jit(
         lambda lam, Kg: jax.grad(lambda p: loss(*p, diffrax.RecursiveCheckpointAdjoint()))(
             (lam, Kg)
@@ -188,7 +182,6 @@ def main(argv=None):
     # gdsmc_s: forward mode, the default of tune(gradient="autodiff")
     c_fwd, s_fwd, _ = timed(lambda: fwd(ctrl.lam, ctrl.K), reps)
     _, s_one, _ = timed(lambda: one(ctrl.lam, ctrl.K), reps)
-    best_s = s_fwd
     if not args.quick:  # reverse mode compiles for ~35 s: full run only
         c_rev, s_rev, _ = timed(lambda: rev(ctrl.lam, ctrl.K), reps)
         records.append(
@@ -205,7 +198,7 @@ def main(argv=None):
     records.append(
         record(
             "gradient",
-            best_s,
+            s_fwd,
             "forward-solve",
             s_one,
             12,
@@ -215,7 +208,7 @@ def main(argv=None):
     records.append(
         record(
             "gradient",
-            best_s,
+            s_fwd,
             "gdsmc-FD",
             24 * s_one,
             12,
@@ -227,7 +220,7 @@ def main(argv=None):
     records.append(
         record(
             "gradient",
-            best_s,
+            s_fwd,
             "scipy-LSODA-FD",
             24 * lsoda["baseline_s"],
             12,
@@ -239,7 +232,7 @@ def main(argv=None):
         records.append(
             record(
                 "gradient",
-                best_s,
+                s_fwd,
                 "scipy-RK45-FD",
                 24 * rk45[0]["baseline_s"],
                 12,
@@ -250,6 +243,7 @@ def main(argv=None):
         print(r, flush=True)
 
     # sweep: noisy (40%), ±20%-perturbed 10 s trajectories; seconds per trajectory
+    n_before = len(records)
     n_sweep = 4 if args.quick else 64
     key = jax.random.key(2)
     kw = {"n": n_sweep, "key": key, "uncertainty": 0.2, "noise_level": 0.4, "chunk": n_sweep}
@@ -277,8 +271,7 @@ def main(argv=None):
         jax.block_until_ready(gdsmc.simulate(plant, ctrl, ref, T1, model=arm, disturbance=d).q)
     loop_s = (time.perf_counter() - t) / loop_n
     Ts = noise.sample_time
-    mid = Ts * (np.arange(int(T1 / Ts) + 2) + 0.5)
-    tables = np.stack([np.asarray(jax.vmap(d)(mid)) for _, d in conditions])
+    tables = np.stack([noise_table(d, T1) for _, d in conditions])
     plants = numba_arm.pack_many([p.params for p, _ in conditions])
     numba_s = {}
     for label, dt in NUMBA_DTS.items():
@@ -289,10 +282,12 @@ def main(argv=None):
                 plants, nominal, LAM, K, PHI, qf, y0, dt, n_steps, tables, Ts, every
             )
 
-        _, numba_s[label], (_, numba_rms) = timed(numba_loop, 3)
-        numba_s[label] /= n_sweep
+        _, loop_s_numba, (_, numba_rms) = timed(numba_loop, 3)
         rel = np.abs(numba_rms / np.asarray(adaptive.metrics["rms_error"]) - 1).max()
-        numba_s[label + " notes"] = f"numba rms_error vs the adaptive sweep: max rel diff {rel:.1e}"
+        numba_s[label] = (
+            loop_s_numba / n_sweep,
+            f"numba rms_error vs the adaptive sweep: max rel diff {rel:.1e}; one core",
+        )
 
     def rel_diff(name):
         a, b = np.asarray(adaptive.metrics[name]), np.asarray(rk4.metrics[name])
@@ -301,7 +296,7 @@ def main(argv=None):
     common = f"per trajectory; n = {n_sweep}, one chunk; {devices} device(s)"
     baselines = [
         ("loop-simulate", loop_s, f"loop of {loop_n} compiled simulate calls"),
-        *[(k, numba_s[k], numba_s[k + " notes"] + "; one core") for k in NUMBA_DTS],
+        *[(label, *numba_s[label]) for label in NUMBA_DTS],
     ]
     lsoda_fd = [r for r in records if r["name"] == "forward_disturbed" and "LSODA" in r["baseline"]]
     if lsoda_fd:
@@ -317,12 +312,10 @@ def main(argv=None):
                 f"{common}; gdsmc adaptive (Tsit5, rtol 1e-6); {adaptive.n_failed} failed; {note}",
             )
         )
-    n_rk4 = 0
     if not args.quick:  # gdsmc's own RK4 at the step numba needs, on the same samples
-        n_rk4 = 2
         diffs = ", ".join(f"{m} {rel_diff(m):.1e}" for m in ("rms_error", "overshoot_pct", "cost"))
         for label, b_s, note in (
-            ("numba-RK4-0.1ms", numba_s["numba-RK4-0.1ms"], "the same algorithm and step"),
+            ("numba-RK4-0.1ms", numba_s["numba-RK4-0.1ms"][0], "the same algorithm and step"),
             ("gdsmc-adaptive", adaptive_s, "the default sweep above"),
         ):
             records.append(
@@ -337,7 +330,7 @@ def main(argv=None):
                     f"{diffs}; {note}",
                 )
             )
-    for r in records[-(len(baselines) + n_rk4) :]:
+    for r in records[n_before:]:
         print(r, flush=True)
 
     # controller_step: one jitted SMC call (a 1 kHz loop has 1000 µs) against numpy

@@ -19,22 +19,17 @@ import subprocess
 import sys
 import time
 
+from problem import step_test
 from records import record
-
-LAM, K, PHI = 5.0, (50.0, 50, 50, 1, 1, 1), 0.2
 
 
 def worker(t1: float, ns: list[int], chunk: int) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
-
     import gdsmc
 
-    arm = gdsmc.ContinuumArm()
-    ref = gdsmc.default_step(arm)
-    ctrl = gdsmc.SlidingModeController(jnp.full(6, LAM), jnp.asarray(K), PHI)
+    arm, ref, ctrl = step_test()
     kw = {"key": jax.random.key(2), "uncertainty": 0.2, "noise_level": 0.4, "chunk": chunk}
     start = time.perf_counter()
     gdsmc.sweep(arm, ctrl, ref, t1, n=chunk, **kw)  # compile (and run one chunk)
