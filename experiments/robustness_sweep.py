@@ -54,7 +54,9 @@ class RobustConfig:
     batch: int = 4
     """samples per iteration"""
     noise_level: float = 0.4
+    """relative noise level of the tuning samples"""
     seed: int = 5
+    """PRNG seed of the tuning samples"""
 
 
 @dataclasses.dataclass(frozen=True)
