@@ -28,7 +28,11 @@ ROTATIONS = ("as_printed", "absolute")
 class Plant(Protocol):
     """What a controller needs of a model, and `simulate` of a plant: any mechanical system
     D(q) q̈ + bias(q, q̇) = B(q) F with n coordinates (a `ContinuumArm`, or a user's
-    pendulum or two-link arm)."""
+    pendulum or two-link arm).
+
+    Optionally, a plant may define `admissible(q, q̇) -> bool`, the states where its model
+    is physical; `simulate` stops and fails a run that leaves it (`ContinuumArm` does).
+    """
 
     def mass_matrix(self, q: Float[Array, " n"]) -> Float[Array, "n n"]: ...
 
@@ -135,6 +139,17 @@ class ContinuumArm(eqx.Module):
     def energy(self, q: Float[Array, "6"], qd: Float[Array, "6"]) -> Float[Array, ""]:
         """Total mechanical energy T + P, exactly as PAPER.md writes them (no constants)."""
         return self.kinetic_energy(q, qd) + self.potential_energy(q)
+
+    def admissible(self, q: Float[Array, "6"], qd: Float[Array, "6"]) -> Array:
+        """Where the model is a physical arm: every module length in (0, 3 s0) and every
+        bend angle in (-π, π) (a module cannot pass through zero length, stretch to
+        three times its rest length on its springs, or fold back on itself). `simulate`
+        stops and fails a run that leaves it: a diverging run gets there long before
+        |q| or |q̇| reaches the generic `divergence` bound. NaN is not judged here (it
+        compares False both ways): `simulate` reports it as a non-finite state."""
+        s, theta = q[:3], q[3:]
+        outside = (s <= 0) | (s >= 3 * self.params.s0) | (jnp.abs(theta) >= jnp.pi)
+        return ~jnp.any(outside)
 
     # --- the terms of the equations of motion (eq 13) -------------------------------------
 

@@ -28,9 +28,10 @@ from .references import AbstractReference
 # The default grid: 1001 uniform samples on [0, t1] (10 ms on the 10 s step test), enough
 # for the metrics and the cost, cheap to save.
 DEFAULT_SAVE_POINTS = 1001
-# A run whose |q| or |q̇| exceeds this is stopped and failed: far above any physical state
-# of the arm (metres, radians, m/s), reached within a few time constants by a real
-# exponential divergence.
+# A run whose |q| or |q̇| exceeds this is stopped and failed, on any plant: far above any
+# physical state of the arm (metres, radians, m/s). A plant can also say where its states
+# stop being physical (`admissible`, as `ContinuumArm` does), which catches a divergence
+# long before this bound does.
 DEFAULT_DIVERGENCE = 1e3
 # Enough for a 10 s run with 40% noise (~100 steps per 5 ms noise sample) with room.
 DEFAULT_MAX_STEPS = 500_000
@@ -119,8 +120,10 @@ class Trajectory(eqx.Module):
 
     `q`, `qd`, `z` (T, n) the state; `F` (T, m) actuator inputs, `u` (T, n) generalized
     forces, `S` (T, n) sliding surface, `e` (T, n) = q - q_d: the law evaluated at the
-    saved states. `ok`: the solve succeeded and every saved value is finite; `result` the
-    diffrax result; `stats` the solver's step counts.
+    saved states. `ok`: the solve succeeded and every saved value is finite;
+    `admissible`: False when the run was stopped because the plant left its `admissible`
+    set (always True for a plant without one); `result` the diffrax result; `stats` the
+    solver's step counts.
     """
 
     ts: Float[Array, " T"]
@@ -132,6 +135,7 @@ class Trajectory(eqx.Module):
     S: Float[Array, "T n"]
     e: Float[Array, "T n"]
     ok: Bool[Array, ""]
+    admissible: Bool[Array, ""]
     result: diffrax.RESULTS
     stats: dict
 
@@ -185,12 +189,22 @@ class ClosedLoop(eqx.Module):
 _vector_field = eqx.filter_jit(lambda loop, t, y, args: loop.vector_field(t, y, args))
 
 
-def _diverged(divergence):
-    def cond_fn(t, y, args, **kwargs):
+def _stop_conditions(plant, divergence):
+    """diffrax event conditions that stop (and fail) a run: |q| or |q̇| above
+    `divergence`, and, if the plant defines `admissible(q, q̇)`, leaving that set."""
+
+    def diverged(t, y, args, **kwargs):
         q, qd, _ = y
         return jnp.maximum(jnp.max(jnp.abs(q)), jnp.max(jnp.abs(qd))) > divergence
 
-    return cond_fn
+    if not hasattr(plant, "admissible"):
+        return (diverged,)
+
+    def inadmissible(t, y, args, **kwargs):
+        q, qd, _ = y
+        return ~plant.admissible(q, qd)
+
+    return diverged, inadmissible
 
 
 def _jump_ts(loop: ClosedLoop, t1: float) -> list[float]:
@@ -239,7 +253,7 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
         saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=controller,
         adjoint=adjoint,
-        event=diffrax.Event(_diverged(divergence)),
+        event=diffrax.Event(stop := _stop_conditions(loop.plant, divergence)),
         max_steps=max_steps,
         throw=False,
     )
@@ -247,8 +261,9 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
     F, u, S, e = jax.vmap(loop.law)(sol.ts, sol.ys)
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in (q, qd, z, F)]))
     ok = (sol.result == diffrax.RESULTS.successful) & finite
+    admissible = ~sol.event_mask[1] if len(stop) > 1 else jnp.array(True)
     stats = {k: sol.stats[k] for k in ("num_steps", "num_accepted_steps", "num_rejected_steps")}
-    return Trajectory(sol.ts, q, qd, z, F, u, S, e, ok, sol.result, stats)
+    return Trajectory(sol.ts, q, qd, z, F, u, S, e, ok, admissible, sol.result, stats)
 
 
 def default_solver(noisy: bool = False) -> diffrax.AbstractSolver:
@@ -309,7 +324,10 @@ def simulate(
       or `FixedStep(dt)`. Default `default_solver(noisy)`: `Kvaerno3`, or `Tsit5` when
       a disturbance or measurement noise is present.
     - `max_steps`: the adaptive solver's step budget.
-    - `divergence`: the run is stopped, and fails, when |q| or |q̇| exceeds this.
+    - `divergence`: the run is stopped, and fails, when |q| or |q̇| exceeds this. It is
+      also stopped, and fails, when the plant defines `admissible(q, q̇)` and it turns
+      False (`ContinuumArm.admissible`: a module length outside (0, 3 s0) or a bend angle
+      outside (-π, π)).
     - `adjoint`: how to differentiate the solve; default diffrax's
       `RecursiveCheckpointAdjoint` (reverse mode); `diffrax.ForwardMode()` for `jax.jacfwd`.
     - `throw`: if True (default) a failed solve raises `RuntimeError` saying what failed
@@ -385,6 +403,8 @@ def _raise_if_failed(traj: Trajectory, max_steps, divergence) -> Trajectory:
     )
     if traj.result == diffrax.RESULTS.max_steps_reached:
         why = f"hit max_steps={max_steps} {when}"
+    elif traj.result == diffrax.RESULTS.event_occurred and not bool(traj.admissible):
+        why = f"diverged: the plant left its admissible set (plant.admissible) {when}"
     elif traj.result == diffrax.RESULTS.event_occurred:
         why = f"diverged: |q| or |q̇| exceeded {divergence:g} {when}"
     elif traj.result != diffrax.RESULTS.successful:

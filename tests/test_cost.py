@@ -39,6 +39,7 @@ def fake_trajectory(ts, e, F):
         S=zeros,
         e=jnp.asarray(e),
         ok=jnp.array(True),
+        admissible=jnp.array(True),
         result=diffrax.RESULTS.successful,
         stats={},
     )

@@ -591,3 +591,26 @@ def test_perturbed():
     zero = p.perturbed(jax.random.key(3), 0.0)
     for name in ("m", "I", "k", "c"):
         np.testing.assert_array_equal(getattr(zero, name), getattr(p, name))
+
+
+def test_admissible_set_boundaries():
+    """Inside: the hanging equilibrium and anything with 0 < s_i < 3 s0_i, |θ_i| < π.
+    Each face of the box, crossed on one coordinate, is outside; NaN is left to the
+    finiteness check (neither in nor out of the box, so `admissible` stays True)."""
+    arm = ContinuumArm(ArmParams(s0=(0.2, 0.25, 0.3)))
+    s0 = np.asarray(arm.params.s0)
+    q = np.concatenate([s0, np.zeros(3)])
+    qd = jnp.zeros(6)
+    assert bool(arm.admissible(jnp.asarray(q), qd))
+    for i in range(3):
+        for value, inside in (
+            (1e-6, True),
+            (0.0, False),
+            (-0.1, False),
+            (3 * s0[i] * (1 - 1e-9), True),
+            (3 * s0[i], False),
+        ):
+            assert bool(arm.admissible(jnp.asarray(q).at[i].set(value), qd)) == inside
+        for value, inside in ((3.1, True), (-3.1, True), (math.pi, False), (-4.0, False)):
+            assert bool(arm.admissible(jnp.asarray(q).at[3 + i].set(value), qd)) == inside
+    assert bool(arm.admissible(jnp.asarray(q).at[0].set(jnp.nan), qd))

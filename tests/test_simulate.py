@@ -253,22 +253,51 @@ def test_perturbed_arm_pid_removes_steady_state_error():
     np.testing.assert_allclose(np.tanh(S / PHI), dG / K, rtol=0, atol=0.02)
 
 
+class _NoBounds(eqx.Module):
+    """The arm as a user's plant that defines no `admissible` set."""
+
+    arm: gdsmc.ContinuumArm
+
+    def mass_matrix(self, q):
+        return self.arm.mass_matrix(q)
+
+    def bias(self, q, qd):
+        return self.arm.bias(q, qd)
+
+    def input_matrix(self, q):
+        return self.arm.input_matrix(q)
+
+
 def test_perturbed_arm_tiny_gain_diverges():
     """K → 0.01 K on the perturbed arm: the run diverges (ok == False, "diverged").
 
     Why: with K ≈ 0 the equivalent control cancels the model's springs, so at rest the plant
     is left with the stiffness ∂(G_plant - G_model)/∂q, which has a negative eigenvalue when
-    some spring of the plant is softer than nominal: an exponential instability."""
+    some spring of the plant is softer than nominal: an exponential instability.
+
+    The arm's `admissible` set stops it first; the same plant without one is stopped later,
+    by the generic |q|, |q̇| > 1e3 bound, and by then its state is far outside that set."""
     stiffness = _np(jax.jacfwd(PLANT.potential_gradient)(REF.qf)) - _np(
         jax.jacfwd(ARM.potential_gradient)(REF.qf)
     )
     assert np.linalg.eigvals(stiffness).real.min() < 0
     tiny = smc(K=0.01 * K)
-    traj = run_explicit(PLANT, tiny, model=ARM, throw=False)
-    assert not bool(traj.ok)
-    assert traj.result == diffrax.RESULTS.event_occurred
-    with pytest.raises(RuntimeError, match=r"diverged: \|q\| or \|q̇\| exceeded 1000"):
+    arm_run = run_explicit(PLANT, tiny, model=ARM, throw=False)
+    bare_run = run_explicit(_NoBounds(PLANT), tiny, model=ARM, throw=False)
+    for traj, admissible in ((arm_run, False), (bare_run, True)):
+        assert not bool(traj.ok)
+        assert traj.result == diffrax.RESULTS.event_occurred
+        assert bool(traj.admissible) == admissible
+    saved = [int(np.isfinite(_np(t.q)).all(axis=1).sum()) for t in (arm_run, bare_run)]
+    assert 0 < saved[0] < saved[1], saved
+    # every state the arm run saved is admissible; the bare run went on past the boundary
+    inside = jax.vmap(PLANT.admissible)(arm_run.q[: saved[0]], arm_run.qd[: saved[0]])
+    assert np.all(_np(inside))
+    assert not bool(PLANT.admissible(bare_run.q[saved[1] - 1], bare_run.qd[saved[1] - 1]))
+    with pytest.raises(RuntimeError, match=r"diverged: the plant left its admissible set"):
         run_explicit(PLANT, tiny, model=ARM)
+    with pytest.raises(RuntimeError, match=r"diverged: \|q\| or \|q̇\| exceeded 1000"):
+        run_explicit(_NoBounds(PLANT), tiny, model=ARM)
 
 
 # --- 3. independent integration --------------------------------------------------------------
