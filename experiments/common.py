@@ -115,10 +115,21 @@ class TuningConfig:
 class SolverConfig:
     """The ODE solver of every closed-loop run."""
 
-    name: Literal["default", "Kvaerno3", "Kvaerno5", "Tsit5"] = "default"
-    """diffrax solver; default: gdsmc.default_solver (Kvaerno3, Tsit5 with noise)"""
+    name: Literal["default", "Rodas5P", "Rodas4", "Kvaerno3", "Kvaerno5", "Tsit5"] = "default"
+    """ODE solver; default: gdsmc.default_solver (Rodas5P, Tsit5 with noise)"""
     rtol: float = 1e-6
     atol: float = 1e-8
+
+    def build(self):
+        """The solver object, or None for gdsmc's default (imports lazily, so that a
+        script can configure JAX before gdsmc is loaded)."""
+        if self.name == "default":
+            return None
+        import diffrax
+
+        import gdsmc
+
+        return getattr(gdsmc if self.name.startswith("Rodas") else diffrax, self.name)()
 
 
 @dataclasses.dataclass(frozen=True)

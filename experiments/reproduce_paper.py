@@ -94,7 +94,6 @@ def resolve(cfg: Config) -> Config:
 
 def run(cfg: Config) -> dict:
     """Run the protocol; returns everything the artifacts are made of."""
-    import diffrax
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -114,7 +113,7 @@ def run(cfg: Config) -> dict:
     smc = gdsmc.SlidingModeController(
         jnp.asarray(c.lam), jnp.asarray(c.K), c.phi, surface=c.surface, switching=c.switching
     )
-    solver = None if cfg.solver.name == "default" else getattr(diffrax, cfg.solver.name)()
+    solver = cfg.solver.build()
     sim = {"solver": solver, "rtol": cfg.solver.rtol, "atol": cfg.solver.atol}
     cost = gdsmc.TrackingCost()
     tc = cfg.tuning

@@ -118,7 +118,6 @@ def main(argv: list[str] | None = None) -> dict:
     jax.config.update("jax_enable_x64", True)
     if cfg.output.cache:
         common.enable_compilation_cache()
-    import diffrax
     import jax.numpy as jnp
     import numpy as np
     import optax
@@ -133,7 +132,7 @@ def main(argv: list[str] | None = None) -> dict:
     smc = gdsmc.SlidingModeController(
         jnp.asarray(c.lam), jnp.asarray(c.K), c.phi, surface=c.surface, switching=c.switching
     )
-    solver = None if cfg.solver.name == "default" else getattr(diffrax, cfg.solver.name)()
+    solver = cfg.solver.build()
     sim = {"solver": solver, "rtol": cfg.solver.rtol, "atol": cfg.solver.atol}
     opt = getattr(optax, cfg.tuning.optimizer)(cfg.tuning.learning_rate)
     timings = {}

@@ -86,6 +86,7 @@ def _rodas(gamma, a_rows, C_rows, c_inner, d_inner, H):
     )
 
 
+# fmt: off
 # Hairer-Wanner's RODAS (rodas.f, METH=1), as in OrdinaryDiffEq.jl's Rodas4Tableau.
 _RODAS4 = _rodas(
     0.25,
@@ -150,6 +151,8 @@ _RODAS5P = _rodas(
     ],
 )
 
+# fmt: on
+
 
 class RosenbrockInterpolation(AbstractLocalInterpolation):
     """The Rodas dense output on [t0, t1]: with θ = (t - t0) / (t1 - t0),
@@ -183,6 +186,27 @@ class RosenbrockInterpolation(AbstractLocalInterpolation):
             return (1 - theta) * y0 + theta * (y1 + (1 - theta) * poly)
 
         return jtu.tree_map(_eval, self.y0, self.y1, self.K)
+
+
+def _factor(W):
+    """x ↦ W⁻¹ x from one LU of W, differentiable as a linear solve.
+
+    Not `lu_solve` on `lu_factor(W)` directly: JAX's JVP of the LU factorisation is
+    ~300x a step on a CPU (16 ms for 6 tangents of an 18 x 18 W), which made forward-mode
+    gradients 5x slower than Kvaerno5's. As in `jnp.linalg.solve`, the factors are
+    constants to AD and `custom_linear_solve` differentiates through W's matvec (the
+    tangent is one more solve), but the factorisation is shared by all the stages."""
+    lu = jsl.lu_factor(jax.lax.stop_gradient(W))
+
+    def solve(b):
+        return jax.lax.custom_linear_solve(
+            lambda x: W @ x,
+            b,
+            solve=lambda _, x: jsl.lu_solve(lu, x),
+            transpose_solve=lambda _, x: jsl.lu_solve(lu, x, trans=1),
+        )
+
+    return solve
 
 
 class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
@@ -225,23 +249,21 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         f0, JT = jax.vmap(_jvp, out_axes=(None, 0))(t_dot, y_dot)
         J, f_t = JT[:n].T, JT[n]
         hg = h * tab.gamma
-        lu = jsl.lu_factor(jnp.eye(n, dtype=dtype) - hg * J)
+        solve = _factor(jnp.eye(n, dtype=dtype) - hg * J)
 
-        ks = []
-        for i in range(s):
-            if i == 0:
-                fi = f0
-            else:
-                yi = y0_flat + sum(float(tab.a[i, j]) * ks[j] for j in range(i) if tab.a[i, j] != 0)
-                fi = f(t0 + float(tab.c[i]) * h, yi)
-            rhs = fi
-            coupling = [float(tab.C[i, j]) * ks[j] for j in range(i) if tab.C[i, j] != 0]
-            if coupling:
-                rhs = rhs + sum(coupling) / h
-            if tab.d[i] != 0:
-                rhs = rhs + (float(tab.d[i]) * h) * f_t
-            ks.append(jsl.lu_solve(lu, hg * rhs))
-        k = jnp.stack(ks)
+        # The stages in a scan, not unrolled: the vector field is then traced and compiled
+        # once, not s - 1 times (the strictly lower a and C rows make the zero-filled k
+        # rows of later stages drop out).
+        a, C = jnp.asarray(tab.a, dtype), jnp.asarray(tab.C, dtype)
+        c, d = jnp.asarray(tab.c, dtype), jnp.asarray(tab.d, dtype)
+
+        def stage(k, i):
+            fi = f(t0 + c[i] * h, y0_flat + a[i] @ k)
+            ki = solve(hg * (fi + (C[i] @ k) / h + (d[i] * h) * f_t))
+            return k.at[i].set(ki), None
+
+        k0 = jnp.zeros((s, n), dtype).at[0].set(solve(hg * (f0 + (d[0] * h) * f_t)))
+        k, _ = jax.lax.scan(stage, k0, jnp.arange(1, s))
         y1_flat = y0_flat + jnp.asarray(tab.m, dtype) @ k
         err_flat = jnp.asarray(tab.e, dtype) @ k
         K = jax.vmap(unravel)(jnp.asarray(tab.H, dtype) @ k)

@@ -24,6 +24,7 @@ from .disturbances import BandLimitedWhiteNoise, noise_for_std
 from .dynamics import ContinuumArm, Plant, forward_dynamics, solve_input
 from .params import is_traced
 from .references import AbstractReference
+from .rosenbrock import Rodas5P
 
 # The default grid: 1001 uniform samples on [0, t1] (10 ms on the 10 s step test), enough
 # for the metrics and the cost, cheap to save.
@@ -271,18 +272,16 @@ def default_solver(noisy: bool = False) -> diffrax.AbstractSolver:
     (`benchmarks/`; 10 s, rtol 1e-6, atol 1e-8, the experiments' gains).
 
     Without noise the closed loop is stiff and smooth (an eigenvalue near -20000/s at the
-    target: the switching gain over the rod inertia): the L-stable implicit `Kvaerno3`
-    takes ~740 steps (0.17 s), `Tsit5` ~70,000. `diffrax.Kvaerno5()` takes ~350 (20%
-    rejected) and is 1.6x faster (gradients 1.2x); it is not the default yet because on
-    one wildly chattering sweep sample (probably diverging, slower than the divergence
-    check) it made the 1- and 2-device chattering index differ by 6e-7 where Kvaerno3
-    differs by 5e-11, and that is not yet understood. With
-    band-limited noise every sample time kicks the stiff mode and the implicit solvers'
-    error estimates chase each transient (Kvaerno3 484,000 steps, Kvaerno5 247,000); the
-    explicit `Tsit5` runs at its stability limit (~100,000 cheap steps, more accurate
-    than asked) and is 20-35x faster.
+    target: the switching gain over the rod inertia). The Rosenbrock `Rodas5P` takes ~144
+    steps (~16 ms on one core): one Jacobian and one LU per step, no Newton iterations.
+    diffrax's implicit `Kvaerno5` takes ~350 steps and 5x the time, `Kvaerno3` ~740,
+    `Tsit5` ~70,000. With band-limited noise every sample time kicks the stiff mode and
+    the error estimates of the stiff solvers chase each transient (`Rodas5P` ~7,000 steps
+    per second of simulated time, `Kvaerno5` ~25,000); the explicit `Tsit5` runs at its
+    stability limit (~10,000 cheap steps per second, more accurate than asked) and is
+    2.6x faster than `Rodas5P`, 20x than `Kvaerno5`.
     """
-    return diffrax.Tsit5() if noisy else diffrax.Kvaerno3()
+    return diffrax.Tsit5() if noisy else Rodas5P()
 
 
 def simulate(
@@ -321,7 +320,7 @@ def simulate(
       step).
     - `solver`: a diffrax solver (adaptive, with a PID step-size controller at `rtol`,
       `atol`, and steps clipped to land on the disturbance's and reference's jump times)
-      or `FixedStep(dt)`. Default `default_solver(noisy)`: `Kvaerno3`, or `Tsit5` when
+      or `FixedStep(dt)`. Default `default_solver(noisy)`: `Rodas5P`, or `Tsit5` when
       a disturbance or measurement noise is present.
     - `max_steps`: the adaptive solver's step budget.
     - `divergence`: the run is stopped, and fails, when |q| or |q̇| exceeds this. It is

@@ -1,0 +1,172 @@
+"""Tests of the Rosenbrock solvers (`gdsmc.rosenbrock`) against truth: empirical orders
+of convergence and of the error estimate on problems with known solutions, L-stability on
+a very stiff problem, agreement with a tight-tolerance solve of gdsmc's closed loop, and
+forward-mode gradients against central finite differences.
+
+The orders check the tableaus (copied from OrdinaryDiffEq.jl): a wrong digit in a
+coefficient breaks an order condition and shows up as a lower observed order.
+"""
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import gdsmc
+from gdsmc.rosenbrock import Rodas4, Rodas5P
+
+SOLVERS = [(Rodas4(), 4), (Rodas5P(), 5)]
+IDS = ["Rodas4", "Rodas5P"]
+
+
+def _solve_const(vf, solver, y0, t1, n, ts=None):
+    """A constant-step solve with n steps, saving at `ts` (and t1)."""
+    saveat = diffrax.SaveAt(t1=True) if ts is None else diffrax.SaveAt(ts=ts)
+    return diffrax.diffeqsolve(
+        diffrax.ODETerm(vf), solver, 0.0, t1, t1 / n, y0, saveat=saveat, max_steps=10_000
+    )
+
+
+def _orders(errors):
+    errors = np.asarray(errors)
+    return np.log2(errors[:-1] / errors[1:])
+
+
+# A nonlinear system (a PyTree state, as gdsmc's) with a known solution:
+# a' = -a², b' = a b  =>  a = 1 / (1 + t), b = 1 + t (b = 1/a).
+def _nonlinear(t, y, args):
+    a, b = y
+    return -(a**2), a * b
+
+
+def _nonlinear_exact(t):
+    return 1 / (1 + t), 1 + t
+
+
+@pytest.mark.parametrize(("solver", "order"), SOLVERS, ids=IDS)
+def test_convergence_order(solver, order):
+    """Global error ~ h^order with constant steps; the dense output converges too."""
+    y0 = (jnp.array([1.0]), jnp.array([1.0]))
+    t1, ts = 2.0, jnp.array([0.33, 1.1, 1.77, 2.0])  # interior ts exercise the dense output
+    errors, dense = [], []
+    for n in (16, 32, 64, 128):
+        ys = _solve_const(_nonlinear, solver, y0, t1, n, ts).ys
+        a_ex, b_ex = _nonlinear_exact(np.asarray(ts))
+        err = np.maximum(np.abs(ys[0][:, 0] - a_ex), np.abs(ys[1][:, 0] - b_ex))
+        errors.append(err[-1])
+        dense.append(err[:-1].max())
+    observed = _orders(errors)
+    assert np.all(np.abs(observed[1:] - order) < 0.35), observed
+    # the dense output is of order `order - 1` locally: at least that globally
+    assert np.all(_orders(dense)[1:] > order - 1 - 0.3), _orders(dense)
+
+
+@pytest.mark.parametrize(("solver", "order"), SOLVERS, ids=IDS)
+def test_error_estimate_order(solver, order):
+    """One step of size h: the local error is O(h^(order+1)), the embedded estimate
+    O(h^order) (the embedded method is one order lower)."""
+    term = diffrax.ODETerm(_nonlinear)
+    y0 = (jnp.array([1.0]), jnp.array([1.0]))
+    local, estimate = [], []
+    for h in (0.1, 0.05, 0.025, 0.0125):
+        y1, y_err, *_ = solver.step(term, 0.0, h, y0, None, None, False)
+        a_ex, b_ex = _nonlinear_exact(h)
+        local.append(max(abs(float(y1[0][0]) - a_ex), abs(float(y1[1][0]) - b_ex)))
+        estimate.append(max(abs(float(y_err[0][0])), abs(float(y_err[1][0]))))
+    assert np.all(np.abs(_orders(local)[1:] - (order + 1)) < 0.4), _orders(local)
+    assert np.all(np.abs(_orders(estimate)[1:] - order) < 0.4), _orders(estimate)
+
+
+@pytest.mark.parametrize(("solver", "order"), SOLVERS, ids=IDS)
+def test_non_autonomous_order(solver, order):
+    """y' = -(y - sin t) + cos t, y = sin t: the stages' times and the h d_i ∂f/∂t terms
+    must be right for the full order (measured without the ∂f/∂t terms: order 1 for
+    Rodas4, 2 for Rodas5P). Non-stiff on purpose: at h |λ| ~ 1 Rodas4 shows the known
+    order reduction of Rosenbrock methods on this (Prothero-Robinson) problem."""
+    L = 1.0
+
+    def vf(t, y, args):
+        return -L * (y - jnp.sin(t)) + jnp.cos(t)
+
+    t1 = 2.0
+    errors = [
+        abs(float(_solve_const(vf, solver, jnp.array([0.0]), t1, n).ys[-1, 0]) - np.sin(t1))
+        for n in (16, 32, 64, 128)
+    ]
+    observed = _orders(errors)
+    assert np.all(np.abs(observed[1:] - order) < 0.4), observed
+
+
+@pytest.mark.parametrize(("solver", "order"), SOLVERS, ids=IDS)
+def test_stiff_large_steps(solver, order):
+    """y' = -1e6 (y - cos t): steps of 0.1 (h λ = -1e5) stay on the slow solution
+    y ≈ cos t + sin(t) / 1e6 (L-stability and stiff accuracy), from an initial layer too."""
+    L = 1e6
+
+    def vf(t, y, args):
+        return -L * (y - jnp.cos(t))
+
+    t1, n = 3.0, 30
+    y = _solve_const(vf, solver, jnp.array([2.0]), t1, n).ys[-1, 0]
+    slow = (L**2 * np.cos(t1) + L * np.sin(t1)) / (L**2 + 1)
+    assert abs(float(y) - slow) < 1e-7
+
+
+# --- gdsmc's closed loop: the step test with the experiments' trial gains ------------------
+
+ARM = gdsmc.ContinuumArm()
+REF = gdsmc.default_step(ARM)
+T1 = 1.0
+TS = np.linspace(0.0, T1, 101)
+LAM, K, PHI = 5.0, np.array([50.0, 50, 50, 1, 1, 1]), 0.2
+
+
+def _smc(K=K):
+    return gdsmc.SlidingModeController(lam=LAM, K=jnp.asarray(K, jnp.float64), phi=PHI)
+
+
+def test_closed_loop_against_tight_reference():
+    """At the default tolerances Rodas5P agrees with Tsit5 at rtol 1e-10 (explicit but
+    accurate: at that tolerance its step is below its stability limit) to 1e-5, in fewer
+    steps than Kvaerno5's ~350 on the 10 s run (the transient is in the first second).
+    Rodas4 is left to the order tests, to keep this file's compilations few."""
+    tight = dict(solver=diffrax.Tsit5(), rtol=1e-10, atol=1e-12)
+    ref = gdsmc.simulate(ARM, _smc(), REF, T1, ts=TS, **tight)
+    traj = gdsmc.simulate(ARM, _smc(), REF, T1, ts=TS, solver=Rodas5P())
+    assert bool(traj.ok)
+    assert np.max(np.abs(np.asarray(traj.q - ref.q))) < 1e-5
+    assert np.max(np.abs(np.asarray(traj.qd - ref.qd))) < 1e-4
+    assert int(traj.stats["num_steps"]) < 300
+
+
+def test_forward_gradient_matches_finite_differences():
+    """d cost / d K through `simulate(..., adjoint=ForwardMode())` (what `tune` uses), one
+    directional derivative per gain, against central differences of the same compiled
+    function (`jax.jvp` also returns the cost: one compilation for both)."""
+
+    def cost(Kg):
+        traj = gdsmc.simulate(
+            ARM,
+            _smc(Kg),
+            REF,
+            0.5,
+            ts=TS[:51],
+            solver=Rodas5P(),
+            rtol=1e-9,
+            atol=1e-11,
+            adjoint=diffrax.ForwardMode(),
+            throw=False,
+        )
+        return jnp.sum((traj.q - REF.qf[None]) ** 2) * (TS[1] - TS[0])
+
+    cost_and_derivative = eqx.filter_jit(lambda Kg, v: jax.jvp(cost, (Kg,), (v,)))
+    for i in (0, 3):  # an s gain and a θ gain
+        e = np.eye(6)[i]
+        eps = 1e-4 * K[i]
+        _, grad = cost_and_derivative(jnp.asarray(K), jnp.asarray(e))
+        plus, _ = cost_and_derivative(jnp.asarray(K + eps * e), jnp.asarray(e))
+        minus, _ = cost_and_derivative(jnp.asarray(K - eps * e), jnp.asarray(e))
+        fd = (float(plus) - float(minus)) / (2 * eps)
+        assert abs(float(grad) - fd) < 1e-4 * abs(fd), (i, float(grad), fd)
