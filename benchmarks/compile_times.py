@@ -23,22 +23,28 @@ given as wall seconds and, in brackets, process CPU seconds: pinned to one core 
 others share, the wall is inflated by the sharing, the CPU time is what an idle core
 would show.
 
-Where the time goes (2 cores x86_64, jax 0.10.2, diffrax 0.7.2; CPU seconds): simulate
-cold 15 = trace 7.8 + XLA 7.0, warm 8.3 = trace 7.6 + cache read 0.3; gradient (forward
-mode, 12 gains) cold 25 = trace 11.3 + XLA 13.2, warm 12.4 = trace 11.2. Of the tracing,
-most is not gdsmc's Python (the right-hand side is traced 5 times, < 1 s) but JAX and
-equinox re-transforming its jaxpr inside diffrax: Kvaerno3's Jacobian (lineax
-JacobianLinearOperator: jax.linearize of the right-hand side, per implicit stage, in
-each of the while-loop bodies diffrax traces, and again under filter_eval_shape and
-closure conversion). Tried by hand (monkeypatched, same results bit for bit, same run
-time): wrapping `ClosedLoop.__call__` in a nested `eqx.filter_jit` lets JAX trace the
-right-hand side once and reuse its cached jaxpr and JVP: trace 7.6 -> 3.1 s (simulate),
-11.2 -> 5.5 s (gradient); warm first calls 8.3 -> 3.9 s and 12.4 -> 6.7 s, cold 15.1 ->
-10.5 s and 25.2 -> 18.9 s. `jax.export` of `_solve` (serialised StableHLO on disk; needs
-the `flatbuffers` package) skips tracing altogether: warm first call 0.49 s with the
-run, against 8.3 s. XLA flags: `--xla_backend_optimization_level=0` saves 1.8 s of
-compile and doubles the run; `--xla_llvm_disable_expensive_passes` saves nothing.
-`jax_persistent_cache_enable_xla_caches` only names XLA:GPU autotuning caches.
+Where the time goes (2 cores x86_64, jax 0.10.2, diffrax 0.7.2; one core, wall seconds),
+with the default Rodas5P: simulate cold 5.0 = trace 0.6 + XLA 4.3, warm 0.9 = trace 0.6 +
+cache read 0.15; gradient (forward mode, 12 gains) cold 15.1 = trace 2.1 + XLA 12.6, warm
+3.0 = trace 2.1 + cache read 0.5. Before it, with Kvaerno3: simulate cold 8.0, warm 3.8;
+gradient cold 14.9, warm 6.6 (wall, both cores), most of the warm time JAX and equinox
+re-transforming the right-hand side's jaxpr inside diffrax and lineax (Kvaerno3's
+Jacobian: jax.linearize per implicit stage, in each while-loop body, under
+filter_eval_shape and closure conversion). What cut it:
+- a nested `eqx.filter_jit` around `ClosedLoop.__call__` (JAX traces the right-hand side
+  once and reuses its jaxpr): Kvaerno3's tracing 7.6 -> 3.1 s (simulate), 11.2 -> 5.5 s
+  (gradient);
+- the Rosenbrock solver, with no Newton loop and its stages in a `lax.scan` (the right-hand
+  side compiled once, not once per stage): simulate cold 7.6 -> 4.9 s, gradient 24 ->
+  14.5 s against the same solver unrolled.
+What does not: `jax.export` of `_solve` (serialised StableHLO on disk; needs the
+`flatbuffers` package) skips tracing of a plain simulate (warm first call 0.49 s with
+Kvaerno3), but an exported function carries only serialised reverse-mode derivatives
+(`vjp_order`), so the forward-mode gradient, traced by the user's `jax.jacfwd`, would
+still be traced. XLA
+flags: `--xla_backend_optimization_level=0` saves 1.8 s of compile and doubles the run;
+`--xla_llvm_disable_expensive_passes` saves nothing. `jax_persistent_cache_enable_xla_
+caches` only names XLA:GPU autotuning caches.
 """
 
 from __future__ import annotations
