@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .dynamics import solve_input
+from .linalg import matvec
 from .params import as_float_array, check_values
 
 SURFACES = ("pd", "pid")
@@ -117,7 +118,7 @@ class SlidingModeController(AbstractController):
             a = a - (lam / 2) ** 2 * e
         S = self.sliding_surface(q, qd, q_d, qd_d, z)
         K = jnp.broadcast_to(self.K, e.shape)
-        return model.mass_matrix(q) @ a + model.bias(q, qd) - K * self.switch(S)
+        return matvec(model.mass_matrix(q), a) + model.bias(q, qd) - K * self.switch(S)
 
 
 class ComputedTorqueController(AbstractController):
@@ -144,7 +145,7 @@ class ComputedTorqueController(AbstractController):
     def generalized_force(self, model, q, qd, q_d, qd_d, qdd_d, z=None):
         e, ed = q - q_d, qd - qd_d
         a = qdd_d - jnp.broadcast_to(self.kd, e.shape) * ed - jnp.broadcast_to(self.kp, e.shape) * e
-        return model.mass_matrix(q) @ a + model.bias(q, qd)
+        return matvec(model.mass_matrix(q), a) + model.bias(q, qd)
 
 
 class LinearPID(AbstractController):

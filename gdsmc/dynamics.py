@@ -1,13 +1,19 @@
-"""The three-module continuum arm: Lagrangian dynamics derived by autodiff (PAPER.md §1).
+"""The three-module continuum arm: Lagrangian dynamics (PAPER.md §1).
 
-The paper prints D, C and G term by term and its OCR garbles them; here they are derived
-with JAX, once, at trace time, from the kinematics p_i(q) (eq 1-3), the energies T, P and
-the dissipation R:
+The paper prints D, C and G term by term and its OCR garbles them; here they follow from
+the kinematics p_i(q) (eq 1-3), the energies T, P and the dissipation R:
 
     D(q) = ∂²T/∂q̇² = Σ m_i J_iᵀJ_i + I_rot,   C(q, q̇) q̇ = Ḋ q̇ - ∂T/∂q = Σ m_i J_iᵀ J̇_i q̇,
     G(q) = ∂P/∂q,   J_i = ∂p_i/∂q,
 
 so the equations of motion (eq 13) read D q̈ + C q̇ + ∂R/∂q̇ + G = F_coeff(q) F.
+
+D and the bias C q̇ + ∂R/∂q̇ + G are written out in closed form, the way the closed loop
+evaluates them thousands of times per solve: as elementwise code they fuse into a few
+XLA kernels, where autodiff of the kinematics left small dots (the forward solve and the
+gradients were 2-3x slower; `benchmarks/README.md`). The tests derive all three again by
+autodiff of T, P and R written from the kinematics, and check them against each other,
+against a hand derivation and against Euler-Lagrange by finite differences.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .linalg import matvec, spd_solve
 from .params import ArmParams
 
 ROTATIONS = ("as_printed", "absolute")
@@ -39,31 +46,6 @@ class Plant(Protocol):
     def bias(self, q: Float[Array, " n"], qd: Float[Array, " n"]) -> Float[Array, " n"]: ...
 
     def input_matrix(self, q: Float[Array, " n"]) -> Float[Array, "n m"]: ...
-
-
-# Up to this many coordinates the SPD solve is an unrolled Cholesky: on a CPU, for a 6x6
-# system, about 2x faster than LAPACK's call overhead, and 5x under vmap (the Jacobian of
-# the closed loop is 18 batched tangents). benchmarks/ measures it.
-_UNROLL_MAX = 8
-
-
-def spd_solve(A: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
-    """x = A⁻¹ b for symmetric positive definite A (a mass matrix)."""
-    n = A.shape[0]
-    if n > _UNROLL_MAX:
-        return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A), b)
-    L = [[None] * n for _ in range(n)]
-    for j in range(n):
-        L[j][j] = jnp.sqrt(A[j, j] - sum(L[j][k] ** 2 for k in range(j)))
-        for i in range(j + 1, n):
-            L[i][j] = (A[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
-    y = []
-    for i in range(n):
-        y.append((b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i])
-    x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
-    return jnp.stack(x)
 
 
 def forward_dynamics(plant: Plant, q, qd, Q) -> Float[Array, " n"]:
@@ -164,11 +146,37 @@ class ContinuumArm(eqx.Module):
         return tail[jnp.maximum(idx[:, None], idx[None, :])].astype(dtype)
 
     def mass_matrix(self, q: Float[Array, "6"]) -> Float[Array, "6 6"]:
-        """D(q) = ∂²T/∂q̇² = Σ_i m_i J_iᵀ J_i + the rotational block, J_i = ∂p_i/∂q by
-        autodiff of the kinematics (eq 1-4)."""
-        J = jax.jacfwd(self.positions)(q)  # (3 masses, 2 components, 6)
-        D = jnp.einsum("i,iak,ial->kl", self.params.m, J, J)
-        return D.at[3:, 3:].add(self._rotational_inertia(D.dtype))
+        """D(q) = ∂²T/∂q̇² = Σ_i m_i J_iᵀ J_i + the rotational block (eq 4), J_i = ∂p_i/∂q.
+
+        In closed form, entry by entry: with e(φ) = (sin φ, cos φ), n(φ) = ∂e/∂φ and
+        p_3 = s1 n3 + s2 e(θ1) + s3 e(θ1 + θ2), the columns of J_i are unit vectors and
+        their perpendiculars, and every entry is a mass times a cosine of their angle
+        (M2 = m2 + m3, M3 = m3). Elementwise code fuses where autodiff of the kinematics
+        leaves small dots (tests: against ∂²T/∂q̇² written out by hand and by autodiff).
+        """
+        p = self.params
+        _, s2, s3, t1, t2, _ = q
+        m1, m2, m3 = p.m[0], p.m[1], p.m[2]
+        M1, M2, M3 = m1 + m2 + m3, m2 + m3, m3
+        S1, C1 = jnp.sin(t1), jnp.cos(t1)
+        Sb, Cb = jnp.sin(t1 + t2), jnp.cos(t1 + t2)
+        S2, C2 = jnp.sin(t2), jnp.cos(t2)
+        R = self._rotational_inertia(s2.dtype)
+        zero = jnp.zeros_like(s2)
+        d03 = -(M2 * s2 * S1 + M3 * s3 * Sb)
+        d04, d13, d23 = -M3 * s3 * Sb, -M3 * s3 * S2, M3 * s2 * S2
+        d33 = M2 * s2**2 + M3 * (s3**2 + 2 * s2 * s3 * C2) + R[0, 0]
+        d34 = M3 * (s3**2 + s2 * s3 * C2) + R[0, 1]
+        d44 = M3 * s3**2 + R[1, 1]
+        rows = [
+            [M1 + zero, M2 * C1, M3 * Cb, d03, d04, zero],
+            [M2 * C1, M2 + zero, M3 * C2, d13, d13, zero],
+            [M3 * Cb, M3 * C2, M3 + zero, d23, zero, zero],
+            [d03, d13, d23, d33, d34, R[0, 2] + zero],
+            [d04, d13, zero, d34, d44, R[1, 2] + zero],
+            [zero, zero, zero, R[2, 0] + zero, R[2, 1] + zero, R[2, 2] + zero],
+        ]
+        return jnp.stack([jnp.stack(r) for r in rows])
 
     def coriolis_matrix(self, q: Float[Array, "6"], qd: Float[Array, "6"]) -> Float[Array, "6 6"]:
         """C(q, q̇) in Christoffel form, C_kj = Σ_i Γ_kji q̇_i, so that Ḋ - 2C is
@@ -180,30 +188,71 @@ class ContinuumArm(eqx.Module):
             - jnp.einsum("ijk,i->kj", dD, qd)
         )
 
+    def _actuator_generalized(self, f: Float[Array, "3 2"]) -> Float[Array, "6"]:
+        """The generalized forces of actuator forces f (3 modules, 2 actuators) acting
+        along the extensions of `_actuator_extensions` (its transpose)."""
+        h = 0.5 * self.params.l
+        return jnp.concatenate([f[:, 0] + f[:, 1], h * (f[:, 0] - f[:, 1])])
+
     def potential_gradient(self, q: Float[Array, "6"]) -> Float[Array, "6"]:
-        """G(q) = ∂P/∂q: gravity and springs."""
-        return jax.grad(self.potential_energy)(q)
+        """G(q) = ∂P/∂q: gravity and springs (the q̇ = 0 part of `bias`)."""
+        return self.bias(q, jnp.zeros_like(q))
 
     def damping_force(self, qd: Float[Array, "6"]) -> Float[Array, "6"]:
         """∂R/∂q̇."""
-        return jax.grad(self.dissipation)(qd)
+        return self._actuator_generalized(self.params.c * self._actuator_extensions(qd))
 
     def bias(self, q: Float[Array, "6"], qd: Float[Array, "6"]) -> Float[Array, "6"]:
-        """C(q, q̇) q̇ + ∂R/∂q̇ + ∂P/∂q: all of eq 13 but D q̈ and the input.
+        """C(q, q̇) q̇ + ∂R/∂q̇ + ∂P/∂q: all of eq 13 but D q̈ and the input, in closed form.
 
         For T = ½ Σ m_i |J_i q̇|² + ½ θ̇ᵀ I_rot θ̇ (I_rot constant), Lagrange's velocity
-        products reduce to C q̇ = Σ_i m_i J_iᵀ (J̇_i q̇): J̇_i q̇ is the second derivative of
-        p_i along q̇, one nested JVP. The same vector as Ḋ q̇ - ∂T/∂q (the tests check it
-        against the Christoffel form) at a fraction of the cost.
+        products reduce to C q̇ = Σ_i m_i J_iᵀ a_i with a_i = J̇_i q̇, the mass's
+        acceleration at q̈ = 0: a_2 = 2 ṡ2 θ̇1 n(θ1) - s2 θ̇1² e(θ1) and a_3 = a_2 + b_3,
+        b_3 = 2 ṡ3 ω n(θ1 + θ2) - s3 ω² e(θ1 + θ2), ω = θ̇1 + θ̇2; below, their projections
+        on the columns of J_i (the tests check the whole against Ḋ q̇ - ∂T/∂q from the
+        Christoffel symbols of autodiff's ∂D/∂q, and against Euler-Lagrange by finite
+        differences).
         """
-
-        def velocity(x):
-            return jax.jvp(self.positions, (x,), (qd,))[1]
-
-        J = jax.jacfwd(self.positions)(q)
-        _, Jd_qd = jax.jvp(velocity, (q,), (qd,))
-        coriolis = jnp.einsum("i,iak,ia->k", self.params.m, J, Jd_qd)
-        return coriolis + self.damping_force(qd) + self.potential_gradient(q)
+        p = self.params
+        _, s2, s3, t1, t2, _ = q
+        _, v2, v3, w1, w2, _ = qd
+        M2, M3 = p.m[1] + p.m[2], p.m[2]
+        S1, C1 = jnp.sin(t1), jnp.cos(t1)
+        Sb, Cb = jnp.sin(t1 + t2), jnp.cos(t1 + t2)
+        S2, C2 = jnp.sin(t2), jnp.cos(t2)
+        wb = w1 + w2
+        # a_2 and b_3 on the directions they meet: n3, e(θ1), n(θ1), e(θ1+θ2), n(θ1+θ2)
+        a2_z = -2 * v2 * w1 * S1 - s2 * w1**2 * C1
+        b3_z = -2 * v3 * wb * Sb - s3 * wb**2 * Cb
+        a2_ea, a2_na = -s2 * w1**2, 2 * v2 * w1
+        b3_ea = -2 * v3 * wb * S2 - s3 * wb**2 * C2
+        b3_na = 2 * v3 * wb * C2 - s3 * wb**2 * S2
+        a3_eb = 2 * v2 * w1 * S2 - s2 * w1**2 * C2 - s3 * wb**2
+        a3_nb = 2 * v2 * w1 * C2 + s2 * w1**2 * S2 + 2 * v3 * wb
+        zero = jnp.zeros_like(s2)
+        coriolis = jnp.stack(
+            [
+                M2 * a2_z + M3 * b3_z,
+                M2 * a2_ea + M3 * b3_ea,
+                M3 * a3_eb,
+                s2 * (M2 * a2_na + M3 * b3_na) + s3 * M3 * a3_nb,
+                s3 * M3 * a3_nb,
+                zero,
+            ]
+        )
+        gravity = p.g * jnp.stack(
+            [
+                -(p.m[0] + M2) + zero,
+                -M2 * C1,
+                -M3 * Cb,
+                M2 * s2 * S1 + M3 * s3 * Sb,
+                M3 * s3 * Sb,
+                zero,
+            ]
+        )
+        springs = p.k * (self._actuator_extensions(q) - p.s0[:, None])
+        dampers = p.c * self._actuator_extensions(qd)
+        return coriolis + gravity + self._actuator_generalized(springs + dampers)
 
     def input_matrix(self, q: Float[Array, "6"]) -> Float[Array, "6 6"]:
         """F_coeff(q), eq 7-12 and 14: generalized forces Q = F_coeff(q) F."""
@@ -238,7 +287,7 @@ class ContinuumArm(eqx.Module):
 
     def acceleration(self, q: Float[Array, "6"], qd: Float[Array, "6"], F: Float[Array, "6"]):
         """q̈ from D q̈ + bias = F_coeff F (eq 13)."""
-        return forward_dynamics(self, q, qd, self.input_matrix(q) @ F)
+        return forward_dynamics(self, q, qd, matvec(self.input_matrix(q), F))
 
     def equilibrium(self, F: Float[Array, "6"] | None = None, iters: int = 20):
         """The static equilibrium q* with G(q*) = F_coeff(q*) F (default F = 0: the arm

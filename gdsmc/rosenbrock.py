@@ -4,7 +4,7 @@ The closed loop without noise is stiff (an eigenvalue near -20000/s at the targe
 smooth. diffrax's implicit Runge-Kutta solvers (`Kvaerno3/5`) spend most of a step in
 their Newton iterations (nested while loops, one linear solve each). A Rosenbrock method
 linearises once per step instead: one Jacobian (a batched `jvp` of the vector field, which
-also gives f(t0, y0) and ∂f/∂t), one LU of W = I - h γ J, then `s` stages of one vector
+also gives f(t0, y0) and ∂f/∂t), one inversion of W = I - h γ J, then `s` stages of one vector
 field evaluation and one triangular solve each, with no loop and no convergence test.
 The `Rodas` methods are L-stable and stiffly accurate and have an embedded error
 estimate and their own dense output, so `SaveAt(ts=...)` costs no extra evaluation.
@@ -27,10 +27,11 @@ import equinox as eqx
 import jax
 import jax.flatten_util
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import jax.tree_util as jtu
 import numpy as np
 from diffrax import AbstractLocalInterpolation
+
+from .linalg import matvec
 
 
 class RosenbrockTableau(eqx.Module):
@@ -189,21 +190,25 @@ class RosenbrockInterpolation(AbstractLocalInterpolation):
 
 
 def _factor(W):
-    """x ↦ W⁻¹ x from one LU of W, differentiable as a linear solve.
+    """x ↦ W⁻¹ x from one inversion of W, differentiable as a linear solve.
 
-    Not `lu_solve` on `lu_factor(W)` directly: JAX's JVP of the LU factorisation is
-    ~300x a step on a CPU (16 ms for 6 tangents of an 18 x 18 W), which made forward-mode
-    gradients 5x slower than Kvaerno5's. As in `jnp.linalg.solve`, the factors are
-    constants to AD and `custom_linear_solve` differentiates through W's matvec (the
-    tangent is one more solve), but the factorisation is shared by all the stages."""
-    lu = jsl.lu_factor(jax.lax.stop_gradient(W))
+    W⁻¹ is formed once a step and each of the s stage solves is then a fused
+    matrix-vector product (`linalg.matvec`): on a CPU, at n = 18, this is half the cost
+    of s pairs of LAPACK triangular solves, and W = I - hγJ is well conditioned for the
+    steps an error-controlled solver takes (its eigenvalues are 1 - hγλ, Re λ ≤ 0 for a
+    stable loop), so forming the inverse loses nothing measurable (the tests check the
+    orders and the closed loop against tight Tsit5, in float64 and float32).
+    W⁻¹ is a constant to AD: `custom_linear_solve` differentiates through W's
+    matvec (the tangent is one more solve). Differentiating the factorisation instead
+    (JAX's JVP of `lu_factor`) was ~300x a step (16 ms for 6 tangents of an 18 x 18 W)."""
+    Winv = jnp.linalg.inv(jax.lax.stop_gradient(W))
 
     def solve(b):
         return jax.lax.custom_linear_solve(
-            lambda x: W @ x,
+            lambda x: matvec(W, x),
             b,
-            solve=lambda _, x: jsl.lu_solve(lu, x),
-            transpose_solve=lambda _, x: jsl.lu_solve(lu, x, trans=1),
+            solve=lambda _, x: matvec(Winv, x),
+            transpose_solve=lambda _, x: matvec(Winv.T, x),
         )
 
     return solve
@@ -257,15 +262,18 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         a, C = jnp.asarray(tab.a, dtype), jnp.asarray(tab.C, dtype)
         c, d = jnp.asarray(tab.c, dtype), jnp.asarray(tab.d, dtype)
 
+        def combine(w, k):  # Σ_j w_j k_j, fused (see `linalg.matvec`)
+            return matvec(k.T, w)
+
         def stage(k, i):
-            fi = f(t0 + c[i] * h, y0_flat + a[i] @ k)
-            ki = solve(hg * (fi + (C[i] @ k) / h + (d[i] * h) * f_t))
+            fi = f(t0 + c[i] * h, y0_flat + combine(a[i], k))
+            ki = solve(hg * (fi + combine(C[i], k) / h + (d[i] * h) * f_t))
             return k.at[i].set(ki), None
 
         k0 = jnp.zeros((s, n), dtype).at[0].set(solve(hg * (f0 + (d[0] * h) * f_t)))
         k, _ = jax.lax.scan(stage, k0, jnp.arange(1, s))
-        y1_flat = y0_flat + jnp.asarray(tab.m, dtype) @ k
-        err_flat = jnp.asarray(tab.e, dtype) @ k
+        y1_flat = y0_flat + combine(jnp.asarray(tab.m, dtype), k)
+        err_flat = combine(jnp.asarray(tab.e, dtype), k)
         K = jax.vmap(unravel)(jnp.asarray(tab.H, dtype) @ k)
         y1 = unravel(y1_flat)
         dense_info = dict(y0=y0, y1=y1, K=K)

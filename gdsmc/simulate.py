@@ -22,6 +22,7 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 from .controllers import AbstractController
 from .disturbances import BandLimitedWhiteNoise, noise_for_std
 from .dynamics import ContinuumArm, Plant, forward_dynamics, solve_input
+from .linalg import matvec
 from .params import is_traced
 from .references import AbstractReference
 from .rosenbrock import Rodas5P
@@ -181,7 +182,7 @@ class ClosedLoop(eqx.Module):
         held = args if isinstance(args, _Held) else _Held()  # FixedStep's held values
         F, _, _, e = self.law(t, y, held.n)
         F = F if held.F is None else held.F
-        Q = self.plant.input_matrix(q) @ F
+        Q = matvec(self.plant.input_matrix(q), F)
         if self.disturbance is not None:
             Q = Q + (self.disturbance(t) if held.d is None else held.d)
         return qd, forward_dynamics(self.plant, q, qd, Q), e

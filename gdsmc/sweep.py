@@ -2,9 +2,12 @@
 
 Sample i draws its perturbed arm and its noise key from `fold_in(key, i)` alone, so the
 numbers depend on (key, i) only: not on the chunk size, the device count or the process
-count. Samples run in fixed-size chunks (one compilation), each chunk's batch axis sharded
-across all visible devices over a 1-D `jax.sharding.Mesh` on the sample axis; only per-sample
-metrics are kept, never trajectories, so memory is bounded by the chunk.
+count (beyond rounding: XLA rounds fused multiply-adds differently for different batch
+shapes, ~1e-14 relative, which can grow to the solver tolerance where it flips an
+adaptive step; tests/test_sweep.py). Samples run in fixed-size chunks (one compilation),
+each chunk's batch axis sharded across all visible devices over a 1-D `jax.sharding.Mesh`
+on the sample axis; only per-sample metrics are kept, never trajectories, so memory is
+bounded by the chunk.
 
 Multi-host: call `jax.distributed.initialize()` (or pass `distributed=True`) in every
 process before the sweep; the mesh then spans every process's devices, each process

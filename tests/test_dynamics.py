@@ -45,6 +45,14 @@ def terms(arm, q, qd):
         T=arm.kinetic_energy(q, qd),
         P=arm.potential_energy(q),
         E=arm.energy(q, qd),
+        # Lagrange's equations by autodiff of the energies (kinematics p_i(q), eq 1-6),
+        # independent of the closed forms of D and the bias:
+        D_T=jax.hessian(arm.kinetic_energy, argnums=1)(q, qd),
+        bias_L=jax.jvp(lambda x: jax.grad(arm.kinetic_energy, 1)(x, qd), (q,), (qd,))[1]
+        - jax.grad(arm.kinetic_energy, 0)(q, qd)
+        + jax.grad(arm.dissipation)(qd)
+        + jax.grad(arm.potential_energy)(q),
+        G_P=jax.grad(arm.potential_energy)(q),
     )
 
 
@@ -287,6 +295,22 @@ def test_entries_against_hand_derivation(p, state, rotation):
     # Kinetic energy is the quadratic form of D.
     _close(r["T"], 0.5 * qd @ D @ qd)
     _close(r["E"], r["T"] + r["P"])
+
+
+@SETTINGS
+@given(p=arm_params(), state=states, rotation=rotations)
+def test_closed_forms_against_autodiff_of_energies(p, state, rotation):
+    """The closed-form D, bias and G are Lagrange's equations of T, P and R: D = ∂²T/∂q̇²,
+    bias = d/dt(∂T/∂q̇) at q̈ = 0 - ∂T/∂q + ∂R/∂q̇ + ∂P/∂q, G = ∂P/∂q, all by autodiff
+    of the kinematics and energies."""
+    q, qd = state
+    r = terms(ContinuumArm(p, rotation), jnp.asarray(q), jnp.asarray(qd))
+    D = np.asarray(r["D"])
+    _close(D, r["D_T"], rtol=1e-12, atol=1e-13 * np.abs(D).max())
+    bias = np.asarray(r["bias"])
+    _close(bias, r["bias_L"], rtol=1e-10, atol=1e-11 * (1 + np.abs(bias).max()))
+    G = np.asarray(r["G"])
+    _close(G, r["G_P"], rtol=1e-12, atol=1e-12 * (1 + np.abs(G).max()))
 
 
 def test_rotation_absolute_vs_as_printed():

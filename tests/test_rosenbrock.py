@@ -114,6 +114,50 @@ def test_stiff_large_steps(solver, order):
     assert abs(float(y) - slow) < 1e-7
 
 
+def test_float32_stiff_coupled():
+    """In float32 (a user without x64), adaptive Rodas5P on a coupled, non-normal stiff
+    linear system y' = A (y - (cos t, 0, 0)), eigenvalues -1e4, -100, -1: W = I - hγJ is
+    inverted in the working precision, and the solution still matches float64's exact one
+    to the tolerance asked (rtol 1e-4)."""
+    V = np.array([[1.0, 0.5, 0.2], [0.0, 1.0, 0.7], [0.3, 0.0, 1.0]])
+    A64 = V @ np.diag([-1e4, -100.0, -1.0]) @ np.linalg.inv(V)
+    t1 = 2.0
+
+    def solve(dtype):
+        A = jnp.asarray(A64, dtype)
+        g = jnp.asarray([1.0, 0.0, 0.0], dtype)
+
+        def vf(t, y, args):
+            return A @ (y - jnp.cos(t) * g)
+
+        ctrl = diffrax.PIDController(rtol=1e-4, atol=1e-6)
+        # times in the state's dtype too, as they are without x64
+        t0, t1_, dt0 = (jnp.asarray(x, dtype) for x in (0.0, t1, 1e-4))
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(vf),
+            Rodas5P(),
+            t0,
+            t1_,
+            dt0,
+            jnp.ones(3, dtype),
+            stepsize_controller=ctrl,
+            max_steps=10_000,
+        )
+        return sol.ys[-1], int(sol.stats["num_steps"])
+
+    y32, steps32 = solve(jnp.float32)
+    assert y32.dtype == jnp.float32
+    # exact: y = x_p(t) + e^{At}(y0 - x_p(0)), x_p the particular solution of the forcing
+    # -A g cos t, x_p = Re[(iI - A)⁻¹ (-A g) e^{it}]
+    g = np.array([1.0, 0.0, 0.0])
+    c = np.linalg.solve(1j * np.eye(3) - A64, -A64 @ g)
+    w, U = np.linalg.eig(A64)
+    expAt = (U @ np.diag(np.exp(w * t1)) @ np.linalg.inv(U)).real
+    exact = (c * np.exp(1j * t1)).real + expAt @ (np.ones(3) - c.real)
+    np.testing.assert_allclose(np.asarray(y32, np.float64), exact, rtol=1e-3, atol=1e-4)
+    assert steps32 < 500  # stiff-stable: an explicit method needs > 2 t1 1e4 / 3.5 steps
+
+
 # --- gdsmc's closed loop: the step test with the experiments' trial gains ------------------
 
 ARM = gdsmc.ContinuumArm()

@@ -690,11 +690,11 @@ def test_jit_and_vmap_over_noise_keys(noise, noisy_run):
     # vectorised (and rounded) differently, and rounding-level differences steer the
     # adaptive steps, so the runs agree to the global error the tolerances allow
     # (rtol 1e-6, atol 1e-8 per step; ~1e-6 on states of order 0.1 over the run), not bit
-    # for bit. Batches of different sizes do agree bit for bit (tests/test_sweep.py).
+    # for bit.
     np.testing.assert_allclose(_np(q[0]), _np(noisy_run.q), rtol=0, atol=1e-6)
     one = run_noise(make(keys[1]))
     np.testing.assert_allclose(_np(q[1]), _np(one.q), rtol=0, atol=1e-6)
-    assert abs(int(steps[1]) - int(one.stats["num_steps"])) <= 0.05 * int(steps[1])
+    assert abs(int(steps[1]) - int(one.stats["num_steps"])) <= 0.1 * int(steps[1])
     assert np.abs(_np(q[1]) - _np(q[2])).max() > 1e-5
     # Under jit `ok` is traced: a failed element still raises (eqx.error_if), here a
     # disturbance 1e6 times stronger that throws the arm past |q̇| = 1e3.

@@ -34,11 +34,15 @@ def result():
     return run(chunk=4)
 
 
-def test_chunk_size_changes_nothing(result):
-    other = run(chunk=3)  # rounded to whole chunks, the last one padded
+def test_chunk_size_changes_nothing_but_rounding(result):
+    """The same samples in chunks of 3 (the last one padded) as in chunks of 4. To rounding
+    only: on a CPU with FMA, XLA contracts multiply-adds differently in a batch's vector
+    lanes and its remainder, so batch shapes differ in the last bits (seen: 3e-14
+    relative; bit-equal when XLA is limited to AVX, which has no FMA)."""
+    other = run(chunk=3)
     np.testing.assert_array_equal(other.ok, result.ok)
     for name, values in result.metrics.items():
-        np.testing.assert_array_equal(other.metrics[name], values, err_msg=name)
+        np.testing.assert_allclose(other.metrics[name], values, rtol=1e-12, atol=0, err_msg=name)
 
 
 def test_some_samples_fail_and_are_masked(result):
