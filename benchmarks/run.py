@@ -62,6 +62,45 @@ def timed(fn, repeats):
     return first, statistics.median(times), out
 
 
+LSODA_BUDGET = 20_000  # RHS calls: 10x a normal noise-free LSODA solve
+
+
+class _Stopped(Exception):
+    pass
+
+
+def scipy_fastest(rhs, y0, method, t_eval, starts):
+    """(solution, seconds, number stopped) of the fastest of `starts` solve_ivp runs, the
+    first from y0 and the others from q0 perturbed by 1e-15 relative; with starts > 1 a
+    run past LSODA_BUDGET right-hand-side calls is stopped and not counted."""
+    rng = np.random.default_rng(0)
+    best, stopped = None, 0
+    for k in range(starts):
+        y = y0.copy()
+        if k:
+            y[:6] *= 1 + 1e-15 * rng.standard_normal(6)
+        calls = [0]
+
+        def counted(t, x, calls=calls):
+            calls[0] += 1
+            if starts > 1 and calls[0] > LSODA_BUDGET:
+                raise _Stopped
+            return rhs(t, x)
+
+        t = time.perf_counter()
+        try:
+            sol = solve_ivp(counted, (0, T1), y, method=method, rtol=RTOL, atol=ATOL, t_eval=t_eval)
+        except _Stopped:
+            stopped += 1
+            continue
+        s_s = time.perf_counter() - t
+        if best is None or s_s < best[1]:
+            best = (sol, s_s)
+    if best is None:
+        raise RuntimeError(f"scipy {method}: every one of {starts} starts passed the budget")
+    return best[0], best[1], stopped
+
+
 def markdown(results) -> str:
     """The records as benchmarks/README.md's table."""
     rows = ["| record | baseline | gdsmc s | baseline s | ratio | n | notes |"]
@@ -131,12 +170,20 @@ def main(argv=None):
         # --quick: noise-free LSODA only (RK45 takes ~40 s, the noisy solves ~100 s each)
         methods = ("RK45", "LSODA") if not args.quick else ("LSODA",) * (dist is None)
         for method in methods:
-            t = time.perf_counter()
-            sol = solve_ivp(
-                rhs, (0, T1), y0, method=method, rtol=RTOL, atol=ATOL, t_eval=np.asarray(tr.ts)
-            )
-            s_s = time.perf_counter() - t
+            # LSODA's cost without noise is bimodal in the initial state: 1e-15 changes of
+            # q0 send it either to ~1,500 RHS calls (0.15 s) or, switched to its non-stiff
+            # mode at the stability limit, to 170,000-195,000 (16-19 s), about half the
+            # time each here. Its baseline is the fastest of several such starts, the
+            # case most favourable to scipy; starts past a call budget are stopped.
+            starts = 5 if method == "LSODA" and dist is None else 1
+            sol, s_s, stopped = scipy_fastest(rhs, y0, method, np.asarray(tr.ts), starts)
             err = q_err(sol.y[:6].T) if sol.success else np.nan
+            extra = (
+                f"; fastest of {starts} starts with q0 perturbed by 1e-15 relative, "
+                f"{stopped} stopped past {LSODA_BUDGET} RHS calls"
+                if starts > 1
+                else ""
+            )
             records.append(
                 record(
                     name,
@@ -144,7 +191,7 @@ def main(argv=None):
                     f"scipy-{method}",
                     s_s,
                     notes=f"{gd_notes}; scipy: {sol.nfev} RHS calls, success={sol.success}, "
-                    f"max |q diff| {err:.1e}",
+                    f"max |q diff| {err:.1e}{extra}",
                 )
             )
             print(records[-1], flush=True)
@@ -224,7 +271,8 @@ def main(argv=None):
             "scipy-LSODA-FD",
             24 * lsoda["baseline_s"],
             12,
-            "24 scipy LSODA solves, extrapolated from the single solve above",
+            "24 scipy LSODA solves, extrapolated from the fastest single solve above "
+            "(FD's perturbed gains would send about half of them to its slow mode)",
         )
     )
     rk45 = [r for r in records if r["name"] == "forward" and r["baseline"] == "scipy-RK45"]

@@ -145,6 +145,22 @@ class ContinuumArm(eqx.Module):
         idx = jnp.arange(3)
         return tail[jnp.maximum(idx[:, None], idx[None, :])].astype(dtype)
 
+    def _trig(self, q: Float[Array, "6"]):
+        """(sin θ1, cos θ1, sin θ2, cos θ2, sin(θ1+θ2), cos(θ1+θ2)): all the model's
+        transcendentals, from four library calls (the angle sums by their formulas).
+
+        The `dot` with the identity is there for XLA's CPU backend: it fuses a sine into
+        every kernel that reads it (36 libm calls per closed-loop evaluation, where 4
+        differ: half of a sweep's run time), and it splits kernels with transcendentals
+        across threads, which on a small machine costs more than it saves. A dot is a
+        library call that nothing fuses with, so the four values are computed once and
+        read. Measured (benchmarks/README.md): the forward solve 2x faster unpinned, a
+        sweep 30%."""
+        t1, t2 = q[3], q[4]
+        raw = jnp.stack([jnp.sin(t1), jnp.cos(t1), jnp.sin(t2), jnp.cos(t2)])
+        S1, C1, S2, C2 = jnp.dot(raw, jnp.eye(4, dtype=raw.dtype))
+        return S1, C1, S2, C2, S1 * C2 + C1 * S2, C1 * C2 - S1 * S2
+
     def mass_matrix(self, q: Float[Array, "6"]) -> Float[Array, "6 6"]:
         """D(q) = ∂²T/∂q̇² = Σ_i m_i J_iᵀ J_i + the rotational block (eq 4), J_i = ∂p_i/∂q.
 
@@ -158,9 +174,7 @@ class ContinuumArm(eqx.Module):
         _, s2, s3, t1, t2, _ = q
         m1, m2, m3 = p.m[0], p.m[1], p.m[2]
         M1, M2, M3 = m1 + m2 + m3, m2 + m3, m3
-        S1, C1 = jnp.sin(t1), jnp.cos(t1)
-        Sb, Cb = jnp.sin(t1 + t2), jnp.cos(t1 + t2)
-        S2, C2 = jnp.sin(t2), jnp.cos(t2)
+        S1, C1, S2, C2, Sb, Cb = self._trig(q)
         R = self._rotational_inertia(s2.dtype)
         zero = jnp.zeros_like(s2)
         d03 = -(M2 * s2 * S1 + M3 * s3 * Sb)
@@ -217,9 +231,7 @@ class ContinuumArm(eqx.Module):
         _, s2, s3, t1, t2, _ = q
         _, v2, v3, w1, w2, _ = qd
         M2, M3 = p.m[1] + p.m[2], p.m[2]
-        S1, C1 = jnp.sin(t1), jnp.cos(t1)
-        Sb, Cb = jnp.sin(t1 + t2), jnp.cos(t1 + t2)
-        S2, C2 = jnp.sin(t2), jnp.cos(t2)
+        S1, C1, S2, C2, Sb, Cb = self._trig(q)
         wb = w1 + w2
         # a_2 and b_3 on the directions they meet: n3, e(θ1), n(θ1), e(θ1+θ2), n(θ1+θ2)
         a2_z = -2 * v2 * w1 * S1 - s2 * w1**2 * C1
@@ -257,9 +269,9 @@ class ContinuumArm(eqx.Module):
     def input_matrix(self, q: Float[Array, "6"]) -> Float[Array, "6 6"]:
         """F_coeff(q), eq 7-12 and 14: generalized forces Q = F_coeff(q) F."""
         h = 0.5 * self.params.l
-        _, s2, _, t1, t2, _ = q
-        c1, c2, c12 = jnp.cos(t1), jnp.cos(t2), jnp.cos(t1 + t2)
-        y = s2 * jnp.sin(t2)
+        s2 = q[1]
+        _, c1, S2, c2, _, c12 = self._trig(q)
+        y = s2 * S2
         one, zero = jnp.ones_like(c1), jnp.zeros_like(c1)
         hh = h * one
         rows = [
@@ -276,11 +288,12 @@ class ContinuumArm(eqx.Module):
         """F with F_coeff(q) F = u, in closed form: F_coeff is block-triangular in the
         per-module sums F_1i + F_2i and differences F_1i - F_2i (det = l³ ≠ 0)."""
         h = 0.5 * self.params.l
-        _, s2, _, t1, t2, _ = q
-        y = s2 * jnp.sin(t2)
+        s2 = q[1]
+        _, C1, S2, C2, _, Cb = self._trig(q)
+        y = s2 * S2
         sum3, diff3 = u[2], u[5] / h
-        sum2, diff2 = u[1] - jnp.cos(t2) * sum3, u[4] / h - diff3
-        sum1 = u[0] - jnp.cos(t1) * sum2 - jnp.cos(t1 + t2) * sum3
+        sum2, diff2 = u[1] - C2 * sum3, u[4] / h - diff3
+        sum1 = u[0] - C1 * sum2 - Cb * sum3
         diff1 = (u[3] - y * sum3) / h - diff2 - diff3
         sums, diffs = jnp.stack([sum1, sum2, sum3]), jnp.stack([diff1, diff2, diff3])
         return jnp.stack([sums + diffs, sums - diffs], axis=-1).reshape(6) / 2
