@@ -23,10 +23,14 @@ given as wall seconds and, in brackets, process CPU seconds: pinned to one core 
 others share, the wall is inflated by the sharing, the CPU time is what an idle core
 would show.
 
-Where the time goes (2 cores x86_64, jax 0.10.2, diffrax 0.7.2; one core, wall seconds),
-with the default Rodas5P: simulate cold 5.0 = trace 0.6 + XLA 4.3, warm 0.9 = trace 0.6 +
-cache read 0.15; gradient (forward mode, 12 gains) cold 15.1 = trace 2.1 + XLA 12.6, warm
-3.0 = trace 2.1 + cache read 0.5. Before it, with Kvaerno3: simulate cold 8.0, warm 3.8;
+Where the time goes (2 cores x86_64, jax 0.10.2, diffrax 0.7.2; wall seconds, both
+cores), with the default Rodas5P and the closed-form model: simulate cold 3.3 = trace
+0.8 + XLA 2.4, warm 1.0 = trace 0.8 + cache read 0.13; gradient (forward mode, 12 gains)
+cold 9.1 = trace 2.1 + XLA 6.7, warm 2.8 = trace 2.1 + cache read 0.4 (most of the
+gradient's tracing is `vmap`'s batching rule for the forward-mode while loop, which
+re-batches the loop body until its batched carries settle). With autodiff of the
+kinematics in the model (one core): simulate cold 5.0, gradient cold 15.1, warm 3.0.
+Before Rodas5P, with Kvaerno3: simulate cold 8.0, warm 3.8;
 gradient cold 14.9, warm 6.6 (wall, both cores), most of the warm time JAX and equinox
 re-transforming the right-hand side's jaxpr inside diffrax and lineax (Kvaerno3's
 Jacobian: jax.linearize per implicit stage, in each while-loop body, under

@@ -19,7 +19,8 @@ from jaxtyping import Array, Float
 
 # Up to this many coordinates the SPD solve is an unrolled Cholesky: on a CPU, for a 6x6
 # system, about 2x faster than LAPACK's call overhead, and 5x under vmap (the Jacobian of
-# the closed loop is 18 batched tangents). benchmarks/ measures it.
+# the closed loop is 19 batched tangents); measured when it was written, not re-measured
+# by benchmarks/. Above it the unrolled code would grow as n³.
 _UNROLL_MAX = 8
 
 

@@ -36,9 +36,9 @@ from .simulate import relative_noise_std, sample_condition, simulate
 GRADIENTS = ("autodiff", "forward", "reverse", "fd")
 # "autodiff" resolves to the mode that makes a tuning run fastest for the 12 gains of the
 # default arm (benchmarks/run.py): forward mode (12 tangents ride along one solve). With
-# the Rodas5P default, reverse mode runs a gradient in half the time (0.085 against
-# 0.17 s on the 10 s step test) but compiles 3x longer (33 against 10 s; the `gradient`
-# record of benchmarks/latest-full.json): forward mode is ahead for the first ~280
+# the Rodas5P default, reverse mode runs a gradient in about the same time (52 against
+# 57 ms on the 10 s step test) but compiles 2.5x longer (23 against 9 s; the `gradient`
+# record of benchmarks/latest-full.json): forward mode is ahead for the first ~2,800
 # iterations.
 AUTODIFF_MODE = "forward"
 # Plain gradient descent on J/J0 in log-gains: a step of 0.5 moves a gain by at most a
