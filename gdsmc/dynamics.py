@@ -164,14 +164,15 @@ class ContinuumArm(eqx.Module):
     def mass_matrix(self, q: Float[Array, "6"]) -> Float[Array, "6 6"]:
         """D(q) = ∂²T/∂q̇² = Σ_i m_i J_iᵀ J_i + the rotational block (eq 4), J_i = ∂p_i/∂q.
 
-        In closed form, entry by entry: with e(φ) = (sin φ, cos φ), n(φ) = ∂e/∂φ and
-        p_3 = s1 n3 + s2 e(θ1) + s3 e(θ1 + θ2), the columns of J_i are unit vectors and
-        their perpendiculars, and every entry is a mass times a cosine of their angle
-        (M2 = m2 + m3, M3 = m3). Elementwise code fuses where autodiff of the kinematics
-        leaves small dots (tests: against ∂²T/∂q̇² written out by hand and by autodiff).
+        In closed form, entry by entry: with e(φ) = (sin φ, cos φ), its derivative e'(φ)
+        and p_3 = s1 n3 + s2 e(θ1) + s3 e(θ1 + θ2), the columns of J_i are unit vectors
+        and lengths times their perpendiculars, so every entry is masses times lengths
+        times the cosine of an angle between two columns (M2 = m2 + m3, M3 = m3).
+        Elementwise code fuses where autodiff of the kinematics leaves small dots (tests:
+        against ∂²T/∂q̇² written out by hand and by autodiff).
         """
         p = self.params
-        _, s2, s3, t1, t2, _ = q
+        s2, s3 = q[1], q[2]
         m1, m2, m3 = p.m[0], p.m[1], p.m[2]
         M1, M2, M3 = m1 + m2 + m3, m2 + m3, m3
         S1, C1, S2, C2, Sb, Cb = self._trig(q)
@@ -221,19 +222,20 @@ class ContinuumArm(eqx.Module):
 
         For T = ½ Σ m_i |J_i q̇|² + ½ θ̇ᵀ I_rot θ̇ (I_rot constant), Lagrange's velocity
         products reduce to C q̇ = Σ_i m_i J_iᵀ a_i with a_i = J̇_i q̇, the mass's
-        acceleration at q̈ = 0: a_2 = 2 ṡ2 θ̇1 n(θ1) - s2 θ̇1² e(θ1) and a_3 = a_2 + b_3,
-        b_3 = 2 ṡ3 ω n(θ1 + θ2) - s3 ω² e(θ1 + θ2), ω = θ̇1 + θ̇2; below, their projections
-        on the columns of J_i (the tests check the whole against Ḋ q̇ - ∂T/∂q from the
-        Christoffel symbols of autodiff's ∂D/∂q, and against Euler-Lagrange by finite
-        differences).
+        acceleration at q̈ = 0: a_2 = 2 ṡ2 θ̇1 e'(θ1) - s2 θ̇1² e(θ1) and a_3 = a_2 + b_3,
+        b_3 = 2 ṡ3 ω e'(θ1 + θ2) - s3 ω² e(θ1 + θ2), ω = θ̇1 + θ̇2 (e and e' as in
+        `mass_matrix`); below, their projections on the columns of J_i. The tests check
+        the whole against Ḋ q̇ - ∂T/∂q from the Christoffel symbols of autodiff's ∂D/∂q,
+        against Lagrange's equations by autodiff of T, P and R, and against
+        Euler-Lagrange by finite differences.
         """
         p = self.params
-        _, s2, s3, t1, t2, _ = q
+        s2, s3 = q[1], q[2]
         _, v2, v3, w1, w2, _ = qd
         M2, M3 = p.m[1] + p.m[2], p.m[2]
         S1, C1, S2, C2, Sb, Cb = self._trig(q)
         wb = w1 + w2
-        # a_2 and b_3 on the directions they meet: n3, e(θ1), n(θ1), e(θ1+θ2), n(θ1+θ2)
+        # a_2, b_3 on the directions they meet: n3, e(θ1), e'(θ1), e(θ1+θ2), e'(θ1+θ2)
         a2_z = -2 * v2 * w1 * S1 - s2 * w1**2 * C1
         b3_z = -2 * v3 * wb * Sb - s3 * wb**2 * Cb
         a2_ea, a2_na = -s2 * w1**2, 2 * v2 * w1

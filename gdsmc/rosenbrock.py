@@ -4,8 +4,9 @@ The closed loop without noise is stiff (an eigenvalue near -20000/s at the targe
 smooth. diffrax's implicit Runge-Kutta solvers (`Kvaerno3/5`) spend most of a step in
 their Newton iterations (nested while loops, one linear solve each). A Rosenbrock method
 linearises once per step instead: one Jacobian (a batched `jvp` of the vector field, which
-also gives f(t0, y0) and ∂f/∂t), one inversion of W = I - h γ J, then `s` stages of one vector
-field evaluation and one triangular solve each, with no loop and no convergence test.
+also gives f(t0, y0) and ∂f/∂t), one inversion of W = I - h γ J, then `s` stages of one
+vector field evaluation and one product with W⁻¹ each, with no loop and no convergence
+test.
 The `Rodas` methods are L-stable and stiffly accurate and have an embedded error
 estimate and their own dense output, so `SaveAt(ts=...)` costs no extra evaluation.
 

@@ -275,10 +275,11 @@ def default_solver(noisy: bool = False) -> diffrax.AbstractSolver:
     Without noise the closed loop is stiff and smooth (an eigenvalue near -20000/s at the
     target: the switching gain over the rod inertia). The Rosenbrock `Rodas5P` takes ~144
     steps (~5 ms on one core): one Jacobian and one inversion per step, no Newton
-    iterations. diffrax's implicit `Kvaerno5` takes ~350 steps and 7x the time, `Kvaerno3` ~740,
-    `Tsit5` ~70,000. With band-limited noise every sample time kicks the stiff mode and
-    the error estimates of the stiff solvers chase each transient (`Rodas5P` ~7,000 steps
-    per second of simulated time, `Kvaerno5` ~25,000); the explicit `Tsit5` runs at its
+    iterations. diffrax's implicit `Kvaerno5` takes ~350 steps and 7x the time,
+    `Kvaerno3` ~740, `Tsit5` ~70,000. With band-limited noise every sample time kicks the
+    stiff mode and the error estimates of the stiff solvers chase each transient
+    (`Rodas5P` ~7,000 steps per second of simulated time, `Kvaerno5` ~25,000); the
+    explicit `Tsit5` runs at its
     stability limit (~10,000 cheap steps per second, more accurate than asked) and is
     2.2x faster than `Rodas5P` (one core, 2 s noisy: 0.26 against 0.56 s).
     """
