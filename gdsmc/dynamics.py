@@ -150,7 +150,7 @@ class ContinuumArm(eqx.Module):
         transcendentals, from four library calls (the angle sums by their formulas).
 
         The `dot` with the identity is there for XLA's CPU backend: it fuses a sine into
-        every kernel that reads it (36 libm calls per closed-loop evaluation, where 4
+        every kernel that reads it (35 libm calls per closed-loop evaluation, where 6
         differ: half of a sweep's run time), and it splits kernels with transcendentals
         across threads, which on a small machine costs more than it saves. A dot is a
         library call that nothing fuses with, so the four values are computed once and
