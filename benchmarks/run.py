@@ -72,7 +72,8 @@ class _Stopped(Exception):
 def scipy_fastest(rhs, y0, method, t_eval, starts):
     """(solution, seconds, number stopped) of the fastest of `starts` solve_ivp runs, the
     first from y0 and the others from q0 perturbed by 1e-15 relative; with starts > 1 a
-    run past LSODA_BUDGET right-hand-side calls is stopped and not counted."""
+    run past LSODA_BUDGET right-hand-side calls is stopped and not counted (with one
+    start the right-hand side is passed as it is, with no counting layer)."""
     rng = np.random.default_rng(0)
     best, stopped = None, 0
     for k in range(starts):
@@ -83,13 +84,14 @@ def scipy_fastest(rhs, y0, method, t_eval, starts):
 
         def counted(t, x, calls=calls):
             calls[0] += 1
-            if starts > 1 and calls[0] > LSODA_BUDGET:
+            if calls[0] > LSODA_BUDGET:
                 raise _Stopped
             return rhs(t, x)
 
+        fun = counted if starts > 1 else rhs
         t = time.perf_counter()
         try:
-            sol = solve_ivp(counted, (0, T1), y, method=method, rtol=RTOL, atol=ATOL, t_eval=t_eval)
+            sol = solve_ivp(fun, (0, T1), y, method=method, rtol=RTOL, atol=ATOL, t_eval=t_eval)
         except _Stopped:
             stopped += 1
             continue

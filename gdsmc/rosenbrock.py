@@ -190,7 +190,7 @@ class RosenbrockInterpolation(AbstractLocalInterpolation):
         return jtu.tree_map(_eval, self.y0, self.y1, self.K)
 
 
-def _factor(W):
+def _linear_solve(W):
     """x ↦ W⁻¹ x from one inversion of W, differentiable as a linear solve.
 
     W⁻¹ is formed once a step and each of the s stage solves is then a fused
@@ -255,7 +255,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         f0, JT = jax.vmap(_jvp, out_axes=(None, 0))(t_dot, y_dot)
         J, f_t = JT[:n].T, JT[n]
         hg = h * tab.gamma
-        solve = _factor(jnp.eye(n, dtype=dtype) - hg * J)
+        solve = _linear_solve(jnp.eye(n, dtype=dtype) - hg * J)
 
         # The stages in a scan, not unrolled: the vector field is then traced and compiled
         # once, not s - 1 times (the strictly lower a and C rows make the zero-filled k

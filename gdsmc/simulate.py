@@ -279,9 +279,9 @@ def default_solver(noisy: bool = False) -> diffrax.AbstractSolver:
     `Kvaerno3` ~740, `Tsit5` ~70,000. With band-limited noise every sample time kicks the
     stiff mode and the error estimates of the stiff solvers chase each transient
     (`Rodas5P` ~7,000 steps per second of simulated time, `Kvaerno5` ~25,000); the
-    explicit `Tsit5` runs at its
-    stability limit (~10,000 cheap steps per second, more accurate than asked) and is
-    2.2x faster than `Rodas5P` (one core, 2 s noisy: 0.26 against 0.56 s).
+    explicit `Tsit5` runs at its stability limit (~10,000 cheap steps per second, more
+    accurate than asked) and is 2.2x faster than `Rodas5P` (one core, 2 s noisy: 0.26
+    against 0.56 s).
     """
     return diffrax.Tsit5() if noisy else Rodas5P()
 

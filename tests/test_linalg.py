@@ -27,11 +27,17 @@ def test_matvec_is_a_matrix_vector_product():
 
 
 def test_matvec_rounding_does_not_depend_on_the_batch():
-    """Bit for bit the same products in batches of 3 and 4 (a sweep's chunks)."""
+    """Bit for bit the same products in batches of any size (a sweep's chunks). At 18 x 18
+    a reduction, `jnp.sum(A * x, -1)`, fails this for some of these sizes."""
     rng = np.random.default_rng(1)
-    A, x = jnp.asarray(rng.standard_normal((4, 18, 18))), jnp.asarray(rng.standard_normal((4, 18)))
+    A, x = (
+        jnp.asarray(rng.standard_normal((16, 18, 18))),
+        jnp.asarray(rng.standard_normal((16, 18))),
+    )
     f = jax.jit(jax.vmap(matvec))
-    np.testing.assert_array_equal(f(A[:3], x[:3]), f(A, x)[:3])
+    full = f(A, x)
+    for b in (1, 2, 3, 5, 7):
+        np.testing.assert_array_equal(f(A[:b], x[:b]), full[:b], err_msg=f"batch {b}")
 
 
 @pytest.mark.parametrize("n", [6, 12], ids=["unrolled", "lapack"])
