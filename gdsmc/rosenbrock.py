@@ -34,6 +34,11 @@ from diffrax import AbstractLocalInterpolation
 
 from .linalg import matvec
 
+try:  # JAX's dead-code elimination (internal; used only to skip zero Jacobian columns)
+    from jax._src.interpreters.partial_eval import dce_jaxpr as _dce_jaxpr
+except ImportError:  # pragma: no cover
+    _dce_jaxpr = None
+
 
 class RosenbrockTableau(eqx.Module):
     """The coefficients of a stiffly accurate Rosenbrock method in transformed form.
@@ -215,6 +220,27 @@ def _linear_solve(W):
     return solve
 
 
+def _read_components(terms, t0, y0, args) -> np.ndarray:
+    """(n,) bool: which components of the flattened state the vector field reads, by
+    JAX's dead-code elimination of its jaxpr at trace time (all of them on a JAX without
+    that internal). A state it ignores, such as the integral of the error under a PD
+    sliding surface, has a zero column in J: leaving it out of the Jacobian's jvp saves
+    its share of every step's linearisation, and of each second derivative that forward
+    mode then takes through it (6 of the default loop's 19 tangents: 11% of a solve or a
+    gradient, benchmarks/README.md)."""
+    leaves, treedef = jtu.tree_flatten(y0)
+    sizes = [np.size(x) for x in leaves]
+    if _dce_jaxpr is None:
+        return np.ones(sum(sizes), bool)
+
+    def vf(*y):
+        return terms.vf(t0, jtu.tree_unflatten(treedef, y), args)
+
+    closed = jax.make_jaxpr(vf)(*leaves)
+    _, read = _dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars))
+    return np.repeat(np.asarray(read, bool), sizes)
+
+
 class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
     """A stiffly accurate, L-stable Rosenbrock method with an embedded error estimate and
     its own dense output (subclasses set `tableau` and `order`)."""
@@ -244,16 +270,20 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         def f(t, y_flat):
             return jax.flatten_util.ravel_pytree(terms.vf(t, unravel(y_flat), args))[0]
 
-        # J and f_t together: n + 1 tangents (the identity in y, then 1 in t) through one
-        # vmapped jvp; its primal output is f(t0, y0), the first stage's evaluation.
-        t_dot = jnp.zeros(n + 1, dtype).at[n].set(1)
-        y_dot = jnp.eye(n + 1, n, dtype=dtype)
+        # J and f_t together: one vmapped jvp, its tangents the unit vectors of the state
+        # components f reads (the other columns of J are zero), then 1 in t; its primal
+        # output is f(t0, y0), the first stage's evaluation.
+        cols = np.flatnonzero(_read_components(terms, t0, y0, args))
+        m = cols.size
+        t_dot = jnp.zeros(m + 1, dtype).at[m].set(1)
+        y_dot = jnp.zeros((m + 1, n), dtype).at[np.arange(m), cols].set(1)
 
         def _jvp(tt, yt):
             return jax.jvp(f, (t0, y0_flat), (tt, yt))
 
         f0, JT = jax.vmap(_jvp, out_axes=(None, 0))(t_dot, y_dot)
-        J, f_t = JT[:n].T, JT[n]
+        J = JT[:n].T if m == n else jnp.zeros((n, n), dtype).at[:, cols].set(JT[:m].T)
+        f_t = JT[m]
         hg = h * tab.gamma
         solve = _linear_solve(jnp.eye(n, dtype=dtype) - hg * J)
 

@@ -114,6 +114,48 @@ def test_stiff_large_steps(solver, order):
     assert abs(float(y) - slow) < 1e-7
 
 
+# A state component the vector field never reads (its Jacobian column is zero, and the
+# solver leaves it out of the Jacobian's jvp): c' = a, c = log(1 + t), placed first so
+# that the columns it skips shift the others.
+def _partly_read(t, y, args):
+    c, a, b = y
+    return a, -(a**2), a * b
+
+
+def test_unread_components_are_found():
+    """`_read_components` finds the unread leaf, also through a nested jit (as gdsmc's
+    `ClosedLoop` is), and counts a leaf read by `0 * c` as read."""
+    from gdsmc.rosenbrock import _read_components
+
+    y0 = (jnp.zeros(2), jnp.ones(2), jnp.ones(2))
+    expected = [False, False, True, True, True, True]
+    for vf in (_partly_read, eqx.filter_jit(_partly_read)):
+        read = _read_components(diffrax.ODETerm(vf), jnp.array(0.0), y0, None)
+        np.testing.assert_array_equal(read, expected)
+
+    def reads_all(t, y, args):
+        c, a, b = y
+        return a + 0 * c[0], -(a**2), a * b
+
+    read = _read_components(diffrax.ODETerm(reads_all), jnp.array(0.0), y0, None)
+    assert read.all()
+
+
+@pytest.mark.parametrize(("solver", "order"), SOLVERS, ids=IDS)
+def test_convergence_order_with_unread_component(solver, order):
+    """The Jacobian assembled from the read columns only keeps the full order in every
+    component (a column put in the wrong place would break the order conditions)."""
+    y0 = (jnp.array([0.0]), jnp.array([1.0]), jnp.array([1.0]))
+    t1 = 2.0
+    errors = []
+    for n in (16, 32, 64, 128):
+        c, a, b = (float(x[-1, 0]) for x in _solve_const(_partly_read, solver, y0, t1, n).ys)
+        a_ex, b_ex = _nonlinear_exact(t1)
+        errors.append(max(abs(c - np.log1p(t1)), abs(a - a_ex), abs(b - b_ex)))
+    observed = _orders(errors)
+    assert np.all(np.abs(observed[1:] - order) < 0.35), observed
+
+
 def test_float32_stiff_coupled():
     """In float32 (a user without x64), adaptive Rodas5P on a coupled, non-normal stiff
     linear system y' = A (y - (cos t, 0, 0)), eigenvalues -1e4, -100, -1: W = I - hγJ is
