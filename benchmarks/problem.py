@@ -77,3 +77,17 @@ def tune_gradient(arm, ref, ctrl, t1=T1, workers=None, mode=None):
     workers = gdsmc.parallel.default_workers() if workers is None else workers
     key = jax.random.key(0)
     return lambda: tune._evaluate(objective, theta, key, workers)
+
+
+def tune_layout(mode, workers):
+    """How `tune`'s last `mode` gradient ran its programs, in words: its `workers` groups
+    side by side, or (where `gdsmc.parallel.blocks_the_pool` said no: batched LAPACK
+    calls) FD's points in one program and forward mode's groups one after another."""
+    import importlib
+
+    tune = importlib.import_module("gdsmc.tune")
+    fn = tune._costs if mode == "fd" else tune._tangents
+    blocked = any(b for key, b in tune._BLOCKS.items() if key[0] is fn)
+    if not blocked:
+        return f"in {workers} group(s) side by side"
+    return "in one program" if mode == "fd" else f"in {workers} group(s) one after another"

@@ -31,7 +31,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 import compile_times  # noqa: E402
 import numpy_arm  # noqa: E402
 import sweep_scaling  # noqa: E402
-from problem import LAM, PHI, T1, K, gain_cost, step_test, tune_gradient  # noqa: E402
+from problem import LAM, PHI, T1, K, gain_cost, step_test, tune_gradient, tune_layout  # noqa: E402
 from records import record  # noqa: E402
 
 try:
@@ -244,7 +244,7 @@ def main(argv=None):
                 "one-program",
                 s_fwd_one,
                 12,
-                f"forward mode, the 12 tangents in {workers} group(s) side by side (compile "
+                f"forward mode, the 12 tangents {tune_layout('forward', workers)} (compile "
                 f"{c_fwd:.0f} s) against all 12 in one program (jax.jacfwd; compile "
                 f"{c_one:.0f} s)",
             )
@@ -278,9 +278,9 @@ def main(argv=None):
             "gdsmc-FD",
             s_fd,
             12,
-            f"tune(gradient='fd'): central differences, 25 solves vmapped, in {workers} "
-            f"group(s) side by side (compile {c_fd:.0f} s); approximate, where autodiff "
-            "is exact",
+            f"tune(gradient='fd'): central differences, 25 solves vmapped, "
+            f"{tune_layout('fd', workers)} (compile {c_fd:.0f} s; batched LAPACK calls run "
+            "one program at a time, gdsmc.parallel); approximate, where autodiff is exact",
         )
     )
     lsoda = next(r for r in records if r["name"] == "forward" and r["baseline"] == "scipy-LSODA")
