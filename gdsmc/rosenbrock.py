@@ -226,8 +226,8 @@ def _read_components(terms, t0, y0, args) -> np.ndarray:
     that internal). A state it ignores, such as the integral of the error under a PD
     sliding surface, has a zero column in J: leaving it out of the Jacobian's jvp saves
     its share of every step's linearisation, and of each second derivative that forward
-    mode then takes through it (6 of the default loop's 19 tangents: 11% of a solve or a
-    gradient, benchmarks/README.md)."""
+    mode then takes through it (6 of the default loop's 19 tangents: a forward solve
+    6.5 -> 5.4 ms and a gradient 31 -> 28 ms, benchmarks/README.md)."""
     leaves, treedef = jtu.tree_flatten(y0)
     sizes = [np.size(x) for x in leaves]
     if _dce_jaxpr is None:

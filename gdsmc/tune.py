@@ -37,8 +37,8 @@ from .simulate import relative_noise_std, sample_condition, simulate
 GRADIENTS = ("autodiff", "forward", "reverse", "fd")
 # "autodiff" resolves to the mode that makes a tuning run fastest for the 12 gains of the
 # default arm (benchmarks/run.py, the `gradient` records of benchmarks/latest-full.json):
-# forward mode, its tangents in `workers` groups side by side, 31 ms a gradient on the 10 s
-# step test with a 9 s compile, against reverse mode's 52 ms and 24 s.
+# forward mode, its tangents in `workers` groups side by side, 28.5 ms a gradient on the
+# 10 s step test with a 9 s compile, against reverse mode's 51 ms and 23 s.
 AUTODIFF_MODE = "forward"
 # Plain gradient descent on J/J0 in log-gains: a step of 0.5 moves a gain by at most a
 # few percent per iteration on the default arm, and converges there without rejections.
