@@ -222,12 +222,13 @@ def _linear_solve(W):
 
 def _read_components(terms, t0, y0, args) -> np.ndarray:
     """(n,) bool: which components of the flattened state the vector field reads, by
-    JAX's dead-code elimination of its jaxpr at trace time (all of them on a JAX without
-    that internal). A state it ignores, such as the integral of the error under a PD
-    sliding surface, has a zero column in J: leaving it out of the Jacobian's jvp saves
-    its share of every step's linearisation, and of each second derivative that forward
-    mode then takes through it (6 of the default loop's 19 tangents: a forward solve
-    6.5 -> 5.4 ms and a gradient 31 -> 28 ms, benchmarks/README.md)."""
+    JAX's dead-code elimination of its jaxpr at trace time (all of them on a JAX whose
+    internal `dce_jaxpr` is missing or has changed: slower, never wrong). A state it
+    ignores, such as the integral of the error under a PD sliding surface, has a zero
+    column in J: leaving it out of the Jacobian's jvp saves its share of every step's
+    linearisation, and of each second derivative that forward mode then takes through it
+    (6 of the default loop's 19 tangents: a forward solve 6.5 -> 5.4 ms and a gradient
+    31 -> 28 ms, benchmarks/README.md)."""
     leaves, treedef = jtu.tree_flatten(y0)
     sizes = [np.size(x) for x in leaves]
     if _dce_jaxpr is None:
@@ -237,8 +238,14 @@ def _read_components(terms, t0, y0, args) -> np.ndarray:
         return terms.vf(t0, jtu.tree_unflatten(treedef, y), args)
 
     closed = jax.make_jaxpr(vf)(*leaves)
-    _, read = _dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars))
-    return np.repeat(np.asarray(read, bool), sizes)
+    try:
+        _, read = _dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars))
+        read = np.asarray(read, bool)
+        if read.shape != (len(leaves),):
+            raise ValueError(f"dce_jaxpr: {read.shape} inputs for {len(leaves)}")
+    except Exception:  # an internal that changed: every component read is always right
+        read = np.ones(len(leaves), bool)
+    return np.repeat(read, sizes)
 
 
 class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):

@@ -141,6 +141,21 @@ def test_unread_components_are_found():
     assert read.all()
 
 
+def test_unread_components_fall_back_to_all(monkeypatch):
+    """Where JAX's internal dead-code elimination is missing or fails, every component
+    counts as read (slower, never wrong)."""
+    import gdsmc.rosenbrock as rb
+
+    def broken(*args, **kwargs):
+        raise TypeError("changed signature")
+
+    y0 = (jnp.zeros(2), jnp.ones(2), jnp.ones(2))
+    for dce in (None, broken):
+        monkeypatch.setattr(rb, "_dce_jaxpr", dce)
+        read = rb._read_components(diffrax.ODETerm(_partly_read), jnp.array(0.0), y0, None)
+        assert read.all()
+
+
 @pytest.mark.parametrize(("solver", "order"), SOLVERS, ids=IDS)
 def test_convergence_order_with_unread_component(solver, order):
     """The Jacobian assembled from the read columns only keeps the full order in every
