@@ -80,9 +80,10 @@ def tune_gradient(arm, ref, ctrl, t1=T1, workers=None, mode=None):
 
 
 def tune_layout(mode, workers):
-    """How `tune`'s last `mode` gradient ran its programs, in words: its `workers` groups
-    side by side, or (where `gdsmc.parallel.blocks_the_pool` said no: batched LAPACK
-    calls) FD's points in one program and forward mode's groups one after another."""
+    """How `tune` has run its `mode` gradients in this process, in words: in `workers`
+    groups side by side, or, if `gdsmc.parallel.blocks_the_pool` said no for any of them
+    (batched LAPACK calls), FD's points in one program and forward mode's groups one
+    after another (the rule of `tune._evaluate`)."""
     import importlib
 
     tune = importlib.import_module("gdsmc.tune")

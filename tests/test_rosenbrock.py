@@ -157,9 +157,15 @@ def test_unread_components_fall_back_to_all(monkeypatch):
 
 
 @pytest.mark.parametrize(("solver", "order"), SOLVERS, ids=IDS)
-def test_convergence_order_with_unread_component(solver, order):
+def test_convergence_order_with_unread_component(solver, order, monkeypatch):
     """The Jacobian assembled from the read columns only keeps the full order in every
-    component (a column put in the wrong place would break the order conditions)."""
+    component (a column put in the wrong place would break the order conditions); the
+    solver's steps did leave the unread column out (a spy on `_read_components`)."""
+    import gdsmc.rosenbrock as rb
+
+    seen = []
+    real = rb._read_components
+    monkeypatch.setattr(rb, "_read_components", lambda *a: seen.append(real(*a)) or seen[-1])
     y0 = (jnp.array([0.0]), jnp.array([1.0]), jnp.array([1.0]))
     t1 = 2.0
     errors = []
@@ -167,6 +173,7 @@ def test_convergence_order_with_unread_component(solver, order):
         c, a, b = (float(x[-1, 0]) for x in _solve_const(_partly_read, solver, y0, t1, n).ys)
         a_ex, b_ex = _nonlinear_exact(t1)
         errors.append(max(abs(c - np.log1p(t1)), abs(a - a_ex), abs(b - b_ex)))
+    assert seen and all(r.tolist() == [False, True, True] for r in seen), seen
     observed = _orders(errors)
     assert np.all(np.abs(observed[1:] - order) < 0.35), observed
 
