@@ -133,6 +133,11 @@ class ContinuumArm(eqx.Module):
         outside = (s <= 0) | (s >= 3 * self.params.s0) | (jnp.abs(theta) >= jnp.pi)
         return ~jnp.any(outside)
 
+    def perturbed(self, key, rel: float) -> ContinuumArm:
+        """The same arm with m, I, k and c each scaled by independent U[1 - rel, 1 + rel]
+        factors (`ArmParams.perturbed`): what `gdsmc.Conditions` draws for `uncertainty`."""
+        return ContinuumArm(self.params.perturbed(key, rel), self.rotation)
+
     # --- the terms of the equations of motion (eq 13) -------------------------------------
 
     def _rotational_inertia(self, dtype) -> Float[Array, "3 3"]:
