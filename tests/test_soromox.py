@@ -1,0 +1,259 @@
+"""gdsmc.plants.SoRoMoX: a SoRoMoX planar PCS soft robot as a gdsmc plant.
+
+The truths: SoRoMoX's own state derivative (`robot.forward_dynamics`), the geometry of a
+constant-curvature arc, the linearity of the rod's mass, elastic and damping forces in
+its density, stiffness and damping, and central finite differences of the closed loop.
+Small models (1-2 segments, 3 Gauss points) and one compiled solve per kind, so the
+file stays cheap (CI installs the soromox extra, so nothing here is skipped there).
+"""
+
+import copy
+import subprocess
+import sys
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import gdsmc
+
+sx = pytest.importorskip("soromox", reason='needs the soromox extra: pip install -e ".[soromox]"')
+from gdsmc.plants import SoRoMoX  # noqa: E402
+
+
+@pytest.fixture(scope="module", autouse=True)
+def numpy_rules():
+    """SoRoMoX's own code needs NumPy's standard promotion (conftest.py sets strict); the
+    adapter sets it for its own calls, this for the tests' direct calls into SoRoMoX."""
+    with jax.numpy_dtype_promotion("standard"), jax.numpy_rank_promotion("allow"):
+        yield
+
+
+L, RADIUS, RHO, E, NU, ETA = 0.1, 0.01, 1070.0, 6e5, 0.45, 5e2
+
+
+def robot(segments, selector=None, **kwargs):
+    link = sx.LinkSpec.circular(
+        length=L,
+        radius=RADIUS,
+        density=RHO,
+        reference_strain=[0.0, 1.0, 0.0],
+        young_modulus=E,
+        poisson_ratio=NU,
+        material_damping_coefficient=ETA,
+    )
+    return sx.PlanarPCS.from_links(
+        [link] * segments,
+        gravity=jnp.array([0.0, -9.81]),
+        structure=sx.PlanarPCSStructure(num_gauss_points=3, strain_selector=selector),
+        **kwargs,
+    )
+
+
+@pytest.fixture(scope="module")
+def two():
+    return SoRoMoX(robot(2))
+
+
+@pytest.fixture(scope="module")
+def one():
+    return SoRoMoX(robot(1))
+
+
+def random_states(key, n, count):
+    kq, kv, ku = jax.random.split(key, 3)
+    scale = jnp.tile(jnp.array([8.0, 0.05, 0.05]), n // 3)  # κ (1/m), stretch, shear
+    q = scale * jax.random.normal(kq, (count, n))
+    qd = 10 * scale * jax.random.normal(kv, (count, n))
+    u = jnp.tile(jnp.array([1e-3, 1.0, 1.0]), n // 3) * jax.random.normal(ku, (count, n))
+    return q, qd, u
+
+
+def test_acceleration_is_soromox_state_derivative(two):
+    """gdsmc's forward_dynamics(plant, q, q̇, A(q) u) is SoRoMoX's own q̈ for input u."""
+    r, n = two.robot, two.num_coordinates
+    q, qd, u = random_states(jax.random.key(0), n, 8)
+
+    @jax.jit
+    def both(q, qd, u):
+        ours = gdsmc.forward_dynamics(two, q, qd, two.input_matrix(q) @ u)
+        theirs = r.forward_dynamics(0.0, jnp.concatenate([q, qd]), (u,))
+        return ours, theirs
+
+    for i in range(q.shape[0]):
+        ours, theirs = both(q[i], qd[i], u[i])
+        np.testing.assert_allclose(theirs[:n], qd[i], rtol=1e-14)
+        scale = np.max(np.abs(theirs[n:]))
+        np.testing.assert_allclose(ours, theirs[n:], rtol=0, atol=1e-8 * scale)
+
+
+def test_rejects_robots_it_cannot_control(one):
+    with pytest.raises(ValueError, match="SoftRobot"):
+        SoRoMoX(gdsmc.ContinuumArm())
+    floating = copy.copy(one.robot)  # as SoRoMoX's own _fixed_base_robot_at_pose does
+    object.__setattr__(floating, "floating_base", True)
+    with pytest.raises(ValueError, match="floating_base"):
+        SoRoMoX(floating)
+    routing = sx.ThreadlikeRouting.linear(intercept=jnp.array([[0.0, 0.005, 0.0]]))
+    thread = sx.ThreadlikeActuator.tendons(routing)  # one tendon: under-actuated
+    with pytest.raises(ValueError, match="1 actuator channels for 3 strain coordinates"):
+        SoRoMoX(robot(1, actuators=thread))
+
+
+def test_configuration_from_backbone_shape(two):
+    q = two.bent([5.0, -3.0])
+    np.testing.assert_array_equal(np.asarray(q), [5.0, 0.0, 0.0, -3.0, 0.0, 0.0])
+    np.testing.assert_allclose(two.robot.strain(q), [5.0, 1.0, 0.0, -3.0, 1.0, 0.0])
+    with pytest.raises(ValueError, match="one entry per segment"):
+        two.bent([1.0, 2.0, 3.0])
+    bending_only = SoRoMoX(robot(1, selector=jnp.array([True, False, False])))
+    np.testing.assert_allclose(bending_only.bent([4.0]), [4.0])
+    with pytest.raises(ValueError, match="strain_selector"):
+        bending_only.configuration([[4.0, 1.1, 0.0]])  # a stretch it cannot take
+
+
+def arc_tip(kappa, length, theta0=np.pi / 2):
+    """The tip of an unstretched constant-curvature arc from the origin along θ0."""
+    theta = theta0 + kappa * length
+    x = (np.sin(theta) - np.sin(theta0)) / kappa
+    y = -(np.cos(theta) - np.cos(theta0)) / kappa
+    return np.array([theta, x, y])
+
+
+def test_tip_and_backbone_are_arcs(one, two):
+    np.testing.assert_allclose(one.tip_poses(one.bent([5.0])[None])[0], arc_tip(5.0, L), atol=1e-12)
+    backbone = np.asarray(one.backbone(one.bent([5.0]), num=11))
+    for s, pose in zip(np.linspace(0, L, 11)[1:], backbone[1:], strict=True):
+        np.testing.assert_allclose(pose, arc_tip(5.0, s), atol=1e-12)
+    # two segments: the second arc starts where and how the first ends
+    first = arc_tip(5.0, L)
+    tip = np.asarray(two.tip_poses(two.bent([5.0, -3.0])[None])[0])
+    rel = arc_tip(-3.0, L, theta0=first[0])
+    np.testing.assert_allclose(tip, [rel[0], first[1] + rel[1], first[2] + rel[2]], atol=1e-12)
+
+
+def test_perturbed_scales_each_link(two, one):
+    """Density, stiffness and damping of each link scaled by factors in [1 - rel, 1 + rel]
+    (read back through SoRoMoX's parameter API); one link: M, K q, D q̇ scale exactly."""
+    rel = 0.2
+    p = two.perturbed(jax.random.key(1), rel)
+    a, b = two.robot.params.link, p.robot.params.link
+    f_rho = np.asarray(b.density / a.density)
+    f_k = np.asarray(b.stiffness[:, 0, 0] / a.stiffness[:, 0, 0])
+    f_d = np.asarray(b.damping[:, 0, 0] / a.damping[:, 0, 0])
+    for f in (f_rho, f_k, f_d):
+        assert np.all((f >= 1 - rel) & (f <= 1 + rel)) and f[0] != f[1]
+    assert len({*f_rho, *f_k, *f_d}) == 6  # independent factors
+    np.testing.assert_allclose(b.stiffness, a.stiffness * f_k[:, None, None], rtol=1e-14)
+    same = two.perturbed(jax.random.key(1), rel)
+    np.testing.assert_array_equal(same.robot.params.link.density, b.density)
+
+    q, qd, _ = random_states(jax.random.key(2), 3, 1)
+    q, qd = q[0], qd[0]
+    p1 = one.perturbed(jax.random.key(3), rel)
+    f = [
+        np.asarray(getattr(p1.robot.params.link, k) / getattr(one.robot.params.link, k))
+        for k in ("density", "stiffness", "damping")
+    ]
+
+    def close(a, b):  # to rounding, relative to the largest entry
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.max(np.abs(b)))
+
+    close(p1.mass_matrix(q), f[0][0] * one.mass_matrix(q))
+    close(p1.robot.elastic_force(q), f[1][0, 0, 0] * one.robot.elastic_force(q))
+    close(p1.robot.damping_matrix(q) @ qd, f[2][0, 0, 0] * one.robot.damping_matrix(q) @ qd)
+    acc = gdsmc.forward_dynamics(one, q, qd, jnp.zeros(3))
+    acc_p = gdsmc.forward_dynamics(p1, q, qd, jnp.zeros(3))
+    assert np.max(np.abs(acc_p - acc)) > 1e-3 * np.max(np.abs(acc))
+    with pytest.raises(ValueError, match="rel must be in"):
+        one.perturbed(jax.random.key(0), 1.5)
+
+
+# --- the closed loop on one segment --------------------------------------------------------
+# Fixed-step RK4 at 1 kHz (sample-and-hold control), not the default Rodas5P: its Jacobian
+# of SoRoMoX's dynamics is most of a solve's compile time (benchmarks/README.md), and
+# these tests compile a primal, a reverse-mode and a forward-mode solve. The loop's fastest
+# mode (the boundary layer, K/(φ M) = RATE) is well inside RK4's stability at this step.
+
+T1, DT = 1.0, 1e-3
+TARGET = 5.0  # 1/m: a quarter of a radian over the 10 cm segment
+LAM, RATE = 20.0, 1000.0
+
+
+def controller(plant, theta):
+    """λ = theta[0], and K per coordinate = theta[1] × RATE × the diagonal of M(0), so that
+    the boundary-layer rate K/(φ M_ii) is the same on bending, stretch and shear (φ = 1)."""
+    M0 = jnp.diag(plant.mass_matrix(jnp.zeros(plant.num_coordinates)))
+    return gdsmc.SlidingModeController(lam=theta[0], K=theta[1] * RATE * M0, phi=1.0)
+
+
+@pytest.fixture(scope="module")
+def loop(one):
+    """A step from the straight rod to a bend of κ = TARGET, and the jitted tracking cost
+    of a `t1` run as a function of θ = (λ, a factor on K)."""
+    ref = gdsmc.Step(jnp.zeros(3), one.bent([TARGET]))
+    cost = gdsmc.TrackingCost()
+
+    def run(theta, t1=T1, adjoint=None):
+        traj = gdsmc.simulate(
+            one, controller(one, theta), ref, t1, solver=gdsmc.FixedStep(DT), adjoint=adjoint
+        )
+        return traj, cost(traj, ref)
+
+    return one, ref, run
+
+
+def test_closed_loop_reaches_bending_target(loop):
+    plant, _, run = loop
+    traj, _ = jax.jit(run)(jnp.array([LAM, 1.0]))
+    assert bool(traj.ok)
+    np.testing.assert_allclose(traj.q[-1], [TARGET, 0.0, 0.0], atol=1e-4 * TARGET)
+    tip = np.asarray(plant.tip_poses(traj)[-1])
+    np.testing.assert_allclose(tip, arc_tip(TARGET, L), atol=1e-5)
+    assert np.max(np.abs(traj.e[:, 0])) == pytest.approx(TARGET)  # it started straight
+
+
+def test_gradients_match_finite_differences(loop):
+    """jax.grad and forward mode of the tracking cost over 0.3 s in θ = (λ, a factor on
+    K) against central finite differences of the same solve."""
+    _, _, run = loop
+    t1 = 0.3
+
+    def J(theta):
+        return run(theta, t1)[1]
+
+    def J_forward(theta):
+        return run(theta, t1, diffrax.ForwardMode())[1]
+
+    theta = jnp.array([LAM, 1.0])
+    reverse = jax.jit(jax.grad(J))(theta)
+    forward = jax.jit(jax.jacfwd(J_forward))(theta)
+    J = jax.jit(J)
+    fd = []
+    for i in range(2):
+        h = 1e-4 * theta[i]
+        dh = jnp.zeros(2).at[i].set(h)
+        fd.append((J(theta + dh) - J(theta - dh)) / (2 * h))
+    fd = np.asarray(fd)
+    assert np.all(np.abs(fd) > 1e-3 * abs(float(J(theta)))), fd  # the gains matter
+    np.testing.assert_allclose(reverse, fd, rtol=1e-5)
+    np.testing.assert_allclose(forward, fd, rtol=1e-5)
+
+
+def test_import_without_soromox_says_how_to_install():
+    """With soromox hidden, `import gdsmc` works and the adapter's ImportError says how to
+    install the extra."""
+    code = (
+        "import sys; sys.modules['soromox'] = None\n"
+        "import gdsmc, gdsmc.plants\n"
+        "try:\n"
+        "    gdsmc.plants.SoRoMoX\n"
+        "except ImportError as e:\n"
+        "    print('ERR', e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert 'ERR gdsmc.plants.SoRoMoX needs the soromox package: pip install -e ".[soromox]"' in (
+        out.stdout
+    )
