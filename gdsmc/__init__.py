@@ -6,6 +6,7 @@ simulation -> metrics and cost -> tuning -> sweeps.
 
 from . import metrics as metrics
 from . import parallel as parallel
+from . import plants as plants
 from .controllers import AbstractController as AbstractController
 from .controllers import ComputedTorqueController as ComputedTorqueController
 from .controllers import LinearPID as LinearPID

@@ -172,42 +172,48 @@ def test_perturbed_scales_each_link(two, one):
 
 
 # --- the closed loop on one segment --------------------------------------------------------
-# Fixed-step RK4 at 1 kHz (sample-and-hold control), not the default Rodas5P: its Jacobian
+# Fixed-step RK4 at 2 kHz (sample-and-hold control), not the default Rodas5P: its Jacobian
 # of SoRoMoX's dynamics is most of a solve's compile time (benchmarks/README.md), and
 # these tests compile a primal, a reverse-mode and a forward-mode solve. The loop's fastest
-# mode (the boundary layer, K/(φ M) = RATE) is well inside RK4's stability at this step.
+# modes (the shear damping, D/M ≈ 1800/s, and the boundary layer, up to ~13 RATE) are
+# inside RK4's stability at this step.
 
-T1, DT = 1.0, 1e-3
+T1, DT = 1.0, 5e-4
 TARGET = 5.0  # 1/m: a quarter of a radian over the 10 cm segment
-LAM, RATE = 20.0, 1000.0
+LAM, RATE = 20.0, 100.0
 
 
 def controller(plant, theta):
-    """λ = theta[0], and K per coordinate = theta[1] × RATE × the diagonal of M(0), so that
-    the boundary-layer rate K/(φ M_ii) is the same on bending, stretch and shear (φ = 1)."""
+    """λ = theta[0], and K per coordinate = theta[1] × RATE × φ × M_ii(0), so that the
+    boundary layer's rates, the eigenvalues of RATE M⁻¹ diag(M) (0.5 to 25 × RATE here),
+    are of the order of RATE on bending, stretch and shear alike (their inertias differ by
+    three orders of magnitude); φ = 100, the initial |S| = λ κ, keeps the law off
+    saturation."""
+    phi = 100.0
     M0 = jnp.diag(plant.mass_matrix(jnp.zeros(plant.num_coordinates)))
-    return gdsmc.SlidingModeController(lam=theta[0], K=theta[1] * RATE * M0, phi=1.0)
+    return gdsmc.SlidingModeController(lam=theta[0], K=theta[1] * RATE * phi * M0, phi=phi)
 
 
 @pytest.fixture(scope="module")
 def loop(one):
-    """A step from the straight rod to a bend of κ = TARGET, and the jitted tracking cost
-    of a `t1` run as a function of θ = (λ, a factor on K)."""
+    """A step from the straight rod to a bend of κ = TARGET; `run(θ, adjoint)` the run and
+    its tracking cost for θ = (λ, a factor on K), and `primal` it jitted (one compile
+    for the tracking test and the finite differences)."""
     ref = gdsmc.Step(jnp.zeros(3), one.bent([TARGET]))
     cost = gdsmc.TrackingCost()
 
-    def run(theta, t1=T1, adjoint=None):
+    def run(theta, adjoint=None):
         traj = gdsmc.simulate(
-            one, controller(one, theta), ref, t1, solver=gdsmc.FixedStep(DT), adjoint=adjoint
+            one, controller(one, theta), ref, T1, solver=gdsmc.FixedStep(DT), adjoint=adjoint
         )
         return traj, cost(traj, ref)
 
-    return one, ref, run
+    return one, run, jax.jit(run)
 
 
 def test_closed_loop_reaches_bending_target(loop):
-    plant, _, run = loop
-    traj, _ = jax.jit(run)(jnp.array([LAM, 1.0]))
+    plant, _, primal = loop
+    traj, _ = primal(jnp.array([LAM, 1.0]))
     assert bool(traj.ok)
     np.testing.assert_allclose(traj.q[-1], [TARGET, 0.0, 0.0], atol=1e-4 * TARGET)
     tip = np.asarray(plant.tip_poses(traj)[-1])
@@ -216,28 +222,19 @@ def test_closed_loop_reaches_bending_target(loop):
 
 
 def test_gradients_match_finite_differences(loop):
-    """jax.grad and forward mode of the tracking cost over 0.3 s in θ = (λ, a factor on
-    K) against central finite differences of the same solve."""
-    _, _, run = loop
-    t1 = 0.3
-
-    def J(theta):
-        return run(theta, t1)[1]
-
-    def J_forward(theta):
-        return run(theta, t1, diffrax.ForwardMode())[1]
-
+    """jax.grad and forward mode of the tracking cost in θ = (λ, a factor on K) against
+    central finite differences of the same solve."""
+    _, run, primal = loop
     theta = jnp.array([LAM, 1.0])
-    reverse = jax.jit(jax.grad(J))(theta)
-    forward = jax.jit(jax.jacfwd(J_forward))(theta)
-    J = jax.jit(J)
+    reverse = jax.jit(jax.grad(lambda th: run(th)[1]))(theta)
+    forward = jax.jit(jax.jacfwd(lambda th: run(th, diffrax.ForwardMode())[1]))(theta)
     fd = []
     for i in range(2):
         h = 1e-4 * theta[i]
         dh = jnp.zeros(2).at[i].set(h)
-        fd.append((J(theta + dh) - J(theta - dh)) / (2 * h))
+        fd.append((primal(theta + dh)[1] - primal(theta - dh)[1]) / (2 * h))
     fd = np.asarray(fd)
-    assert np.all(np.abs(fd) > 1e-3 * abs(float(J(theta)))), fd  # the gains matter
+    assert np.all(np.abs(fd) > 1e-3 * float(primal(theta)[1])), fd  # the gains matter
     np.testing.assert_allclose(reverse, fd, rtol=1e-5)
     np.testing.assert_allclose(forward, fd, rtol=1e-5)
 

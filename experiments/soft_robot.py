@@ -1,0 +1,542 @@
+"""SMC and GD-SMC on a SoRoMoX soft robot: a bending step in strain space, gradient tuning,
+and robustness over perturbed materials with and without input noise.
+
+    python experiments/soft_robot.py [--quick] [--robot.segments 3] [--out DIR] ...
+
+The robot is a SoRoMoX planar piecewise-constant-strain (PCS) rod (`gdsmc.plants.SoRoMoX`,
+`pip install -e ".[soromox]"`), mounted upright at its base, under gravity, fully actuated
+(SoRoMoX's default identity actuation: one generalized force per strain).
+Its coordinates are the strains of each segment (bending κ, stretch σx - 1, shear σy); the
+test bends the straight rod to a constant curvature per segment, a step at t = 0.
+
+1. trial-and-error SMC: λ, K, φ picked by hand (`ControllerConfig`);
+2. GD-SMC: `gdsmc.tune` from those gains on the certain robot, no disturbance;
+3. both swept over robots whose density, stiffness and damping of every link are scaled
+   by independent U[1 - rel, 1 + rel] (`SoRoMoX.perturbed`), nominal model in the
+   controller, without and with band-limited input noise.
+
+Writes config.json, metrics.json, summary.json, results.md and the figures
+backbone.png, strains.png, tip.png, box_rms_error.png into a run directory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+
+import common
+import numpy as np
+from common import OutputConfig, check, finite_positive
+
+CONTROLLERS = ("smc", "gdsmc")
+LABELS = {"smc": "trial-and-error SMC", "gdsmc": "GD-SMC"}
+STRAINS = ("κ", "σx - 1", "σy")
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotConfig:
+    """The rod: identical silicone-like segments (SoRoMoX `LinkSpec.circular`).
+
+    Values for a cast silicone elastomer (Dragon Skin 30-like): density 1070 kg/m³, Young's
+    modulus 0.6 MPa, Poisson's ratio 0.45 (SoRoMoX needs < 0.5 for its shear modulus);
+    the material damping 500 Pa s gives the first bending mode a damping ratio of ~0.07.
+    """
+
+    segments: int = 2
+    """constant-strain segments"""
+    length: float = 0.1
+    """segment length [m]"""
+    radius: float = 0.01
+    """solid circular cross-section radius [m]"""
+    density: float = 1070.0
+    """[kg/m³]"""
+    young_modulus: float = 6e5
+    """[Pa]"""
+    poisson_ratio: float = 0.45
+    damping: float = 500.0
+    """SoRoMoX's material_damping_coefficient [Pa s]"""
+    gravity: float = 9.81
+    """[m/s²], along -y (the rod stands along +y)"""
+    gauss_points: int = 5
+    """SoRoMoX's quadrature points per segment"""
+    shear: bool = False
+    """keep the transverse shear strain σy (default: a shear-rigid rod, bending and stretch
+    only, as is usual for slender soft arms; with shear the loop is stiff: the shear
+    mode's damping over its effective inertia is ~1e4/s, and fixed-step RK4 needs
+    solver.dt ≤ 1e-4 or the adaptive Rodas5P)"""
+
+    def strains(self) -> tuple[str, ...]:
+        return STRAINS if self.shear else STRAINS[:2]
+
+
+@dataclasses.dataclass(frozen=True)
+class ReferenceConfig:
+    """The bending step: from the straight rod to a constant curvature per segment."""
+
+    curvature: tuple[float, ...] = (6.0, -4.0)
+    """target κ per segment [1/m] (κ L is each segment's bend angle, 0.6 and -0.4 rad)"""
+    t1: float = 2.0
+    """horizon [s]"""
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerConfig:
+    """The trial-and-error SMC, the starting point of gradient descent.
+
+    Picked by hand: the strains' inertias differ by three orders of magnitude (bending
+    ~1e-7, stretch ~1e-4 in SoRoMoX's units), so one K for all would be far too soft on
+    some and unstable on others. Instead K_i = rate · φ · M_ii(0), the coordinate's own
+    inertia at the straight rod: inside the boundary layer Ṡ ≈ -rate M⁻¹ diag(M) S, whose
+    rates are of the order of `rate` on every strain (between 0.5 and a few tens × rate:
+    the couplings of M). λ = 10/s gives a 0.1 s error time constant on the surface, and
+    φ = 30, about the initial |S| = λ |Δκ|, keeps the law off saturation.
+    """
+
+    lam: float = 10.0
+    """sliding surface slope λ [1/s]"""
+    rate: float = 50.0
+    """the boundary layer's closing rate K/(φ M_ii) [1/s], every coordinate alike"""
+    phi: float = 30.0
+    """boundary layer width φ"""
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningConfig:
+    """Gradient descent on λ and K (gdsmc.tune)."""
+
+    steps: int = 30
+    """iterations"""
+    learning_rate: float = 0.5
+    """plain gradient descent on J/J0 in log-gains (gdsmc.tune's default optimizer)"""
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """The Monte-Carlo robustness sweep."""
+
+    n: int = 200
+    """perturbed robots per controller and noise level"""
+    uncertainty: float = 0.2
+    """relative half-width of each link's density, stiffness and damping factors"""
+    levels: tuple[float, ...] = (0.0, 0.4)
+    """relative input-noise levels (gdsmc.relative_noise; 0: none)"""
+    seed: int = 0
+    chunk: int = 32
+    """samples per compiled batch"""
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverConfig:
+    """The ODE solver of every run.
+
+    Default: fixed-step RK4 at 1 kHz with the control held over each step (a digital
+    controller). With the mass-scaled gains above the loop is not stiff (its fastest
+    modes, ~150/s and the axial vibration at ~270 rad/s, are well inside RK4's stability
+    at 1 ms), and the adaptive `Rodas5P` would spend most of the first call compiling the
+    Jacobian of SoRoMoX's dynamics (benchmarks/README.md).
+    """
+
+    name: str = "rk4"
+    """rk4 (gdsmc.FixedStep), Rodas5P or Tsit5 (adaptive, at rtol/atol)"""
+    dt: float = 1e-3
+    """rk4 step [s]; must divide the noise sample time"""
+    rtol: float = 1e-6
+    atol: float = 1e-8
+
+    def build(self):
+        import diffrax
+
+        import gdsmc
+
+        if self.name == "rk4":
+            return gdsmc.FixedStep(self.dt)
+        return gdsmc.Rodas5P() if self.name == "Rodas5P" else diffrax.Tsit5()
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """SMC and GD-SMC on a SoRoMoX planar PCS soft robot."""
+
+    robot: RobotConfig = RobotConfig()
+    reference: ReferenceConfig = ReferenceConfig()
+    controller: ControllerConfig = ControllerConfig()
+    tuning: TuningConfig = TuningConfig()
+    sweep: SweepConfig = SweepConfig()
+    solver: SolverConfig = SolverConfig()
+    output: OutputConfig = OutputConfig()
+    noise_sample_time: float = 0.005
+    """band-limited noise sample time [s]"""
+    snapshots: int = 6
+    """instants of the backbone figure"""
+    quick: bool = False
+    """the same protocol, smaller: 1 s horizon, 4 tuning steps, 16 samples per cell"""
+
+
+def resolve(cfg: Config) -> Config:
+    """Apply --quick, then refuse bad values (naming the field) before anything compiles."""
+    if cfg.quick:
+        cfg = dataclasses.replace(
+            cfg,
+            reference=dataclasses.replace(cfg.reference, t1=min(cfg.reference.t1, 1.0)),
+            tuning=dataclasses.replace(cfg.tuning, steps=min(cfg.tuning.steps, 4)),
+            sweep=dataclasses.replace(cfg.sweep, n=min(cfg.sweep.n, 16), chunk=8),
+        )
+    r = cfg.robot
+    check(r.segments >= 1, "robot.segments", r.segments, "must be >= 1")
+    for name in ("length", "radius", "density", "young_modulus"):
+        finite_positive(f"robot.{name}", getattr(r, name))
+    check(-1 < r.poisson_ratio < 0.5, "robot.poisson_ratio", r.poisson_ratio, "in (-1, 0.5)")
+    check(r.damping >= 0, "robot.damping", r.damping, "must be >= 0")
+    check(r.gauss_points >= 1, "robot.gauss_points", r.gauss_points, "must be >= 1")
+    check(
+        len(cfg.reference.curvature) == r.segments,
+        "reference.curvature",
+        cfg.reference.curvature,
+        f"needs one curvature per segment ({r.segments})",
+    )
+    finite_positive("reference.t1", cfg.reference.t1)
+    finite_positive("controller.lam", cfg.controller.lam)
+    finite_positive("controller.rate", cfg.controller.rate)
+    finite_positive("controller.phi", cfg.controller.phi)
+    check(cfg.tuning.steps >= 0, "tuning.steps", cfg.tuning.steps, "must be >= 0")
+    check(cfg.sweep.n >= 1, "sweep.n", cfg.sweep.n, "must be >= 1")
+    check(cfg.sweep.chunk >= 1, "sweep.chunk", cfg.sweep.chunk, "must be >= 1")
+    u = cfg.sweep.uncertainty
+    check(0 <= u < 1, "sweep.uncertainty", u, "must be in [0, 1)")
+    check(all(x >= 0 for x in cfg.sweep.levels), "sweep.levels", cfg.sweep.levels, ">= 0")
+    s = cfg.solver
+    check(s.name in ("rk4", "Rodas5P", "Tsit5"), "solver.name", s.name, "rk4, Rodas5P or Tsit5")
+    finite_positive("solver.dt", s.dt)
+    ratio = cfg.noise_sample_time / s.dt
+    check(
+        s.name != "rk4" or abs(ratio - round(ratio)) < 1e-9 * ratio,
+        "solver.dt",
+        s.dt,
+        f"must divide noise_sample_time = {cfg.noise_sample_time}",
+    )
+    check(cfg.snapshots >= 2, "snapshots", cfg.snapshots, "must be >= 2")
+    return cfg
+
+
+def build_robot(r: RobotConfig):
+    """The SoRoMoX PlanarPCS of `r`, wrapped as a gdsmc plant."""
+    import jax.numpy as jnp
+    import soromox
+
+    from gdsmc.plants import SoRoMoX
+
+    link = soromox.LinkSpec.circular(
+        length=r.length,
+        radius=r.radius,
+        density=r.density,
+        reference_strain=[0.0, 1.0, 0.0],
+        young_modulus=r.young_modulus,
+        poisson_ratio=r.poisson_ratio,
+        material_damping_coefficient=r.damping,
+    )
+    selector = None if r.shear else jnp.array([True, True, False] * r.segments)
+    robot = soromox.PlanarPCS.from_links(
+        [link] * r.segments,
+        gravity=jnp.array([0.0, -r.gravity]),
+        structure=soromox.PlanarPCSStructure(
+            num_gauss_points=r.gauss_points, strain_selector=selector
+        ),
+    )
+    return SoRoMoX(robot)
+
+
+def trial_and_error_smc(plant, c: ControllerConfig):
+    """The hand-picked SMC of `ControllerConfig`: K_i = rate · φ · M_ii(0)."""
+    import jax.numpy as jnp
+
+    import gdsmc
+
+    n = plant.num_coordinates
+    inertia = jnp.diag(plant.mass_matrix(jnp.zeros(n)))
+    return gdsmc.SlidingModeController(
+        lam=jnp.full(n, c.lam), K=c.rate * c.phi * inertia, phi=c.phi
+    )
+
+
+def main(argv: list[str] | None = None) -> dict:
+    t_start = time.perf_counter()
+    cfg = resolve(common.load_config(Config, sys.argv[1:] if argv is None else argv))
+    out_dir = common.resolve_out(cfg.output, "soft_robot")
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    if cfg.output.cache:
+        common.enable_compilation_cache()
+    import jax.numpy as jnp
+
+    import gdsmc
+
+    plant = build_robot(cfg.robot)
+    n, t1 = plant.num_coordinates, cfg.reference.t1
+    ref = gdsmc.Step(jnp.zeros(n), plant.bent(cfg.reference.curvature))
+    smc = trial_and_error_smc(plant, cfg.controller)
+    sim = {"solver": cfg.solver.build(), "rtol": cfg.solver.rtol, "atol": cfg.solver.atol}
+    timings = {}
+
+    t = time.perf_counter()
+    print(f"tuning GD-SMC on the certain robot ({cfg.tuning.steps} steps) ...")
+    import optax
+
+    tuned = gdsmc.tune(
+        plant,
+        smc,
+        ref,
+        t1,
+        optimizer=optax.sgd(cfg.tuning.learning_rate),
+        steps=cfg.tuning.steps,
+        **sim,
+    )
+    ctrls = {"smc": smc, "gdsmc": tuned.best}
+    timings["tuning"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    ts = jnp.linspace(0.0, t1, 501)
+    runs, metrics = {}, {}
+    for name, ctrl in ctrls.items():
+        traj = gdsmc.simulate(plant, ctrl, ref, t1, ts=ts, **sim)
+        runs[name] = traj
+        m = {k: float(v) for k, v in gdsmc.metrics.summary(traj, ref).items() if np.ndim(v) == 0}
+        m["cost"] = float(gdsmc.TrackingCost()(traj, ref))
+        tip, goal = plant.tip_poses(traj)[-1], plant.tip_poses(ref.qf[None])[0]
+        m["final_tip_error_mm"] = 1e3 * float(jnp.linalg.norm(tip[1:] - goal[1:]))
+        metrics[name] = m
+    timings["runs"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    sweeps, arrays = {}, {}
+    sw = cfg.sweep
+    for name, ctrl in ctrls.items():
+        sweeps[name] = {}
+        for level in sw.levels:
+            print(f"sweep {LABELS[name]}, noise level {level:g}: {sw.n} perturbed robots")
+            res = gdsmc.sweep(
+                plant,
+                ctrl,
+                ref,
+                t1,
+                n=sw.n,
+                key=jax.random.key(sw.seed),
+                uncertainty=sw.uncertainty,
+                noise_level=level if level > 0 else None,
+                noise_sample_time=cfg.noise_sample_time,
+                chunk=sw.chunk,
+                progress=False,
+                **sim,
+            )
+            sweeps[name][f"{level:g}"] = res.summary()
+            for k, v in res.metrics.items():
+                arrays[f"{name}/{level:g}/{k}"] = np.asarray(v)
+            arrays[f"{name}/{level:g}/ok"] = np.asarray(res.ok)
+    timings["sweeps"] = time.perf_counter() - t
+
+    gains = {k: {"lam": np.asarray(v.lam), "K": np.asarray(v.K)} for k, v in ctrls.items()}
+    run_dir = common.RunDir(out_dir)
+    try:
+        run_dir.write_json("config.json", {"config": cfg, "versions": versions()})
+        run_dir.write_json("metrics.json", {"runs": metrics, "gains": gains})
+        run_dir.write_json("summary.json", sweeps)
+        with open(run_dir.path("sweep.npz"), "wb") as f:
+            np.savez(f, **arrays)
+        run_dir.path("results.md").write_text(table(cfg, metrics, gains, sweeps, tuned))
+        figures(cfg, plant, ref, runs, arrays, run_dir.path)
+        run_dir.commit()
+    except BaseException:
+        run_dir.abort()
+        raise
+    timings["total"] = time.perf_counter() - t_start
+    print()
+    print(table(cfg, metrics, gains, sweeps, tuned))
+    print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
+    print(f"wrote {out_dir}/")
+    return {"out_dir": out_dir, "metrics": metrics, "summary": sweeps}
+
+
+def versions() -> dict:
+    import soromox
+
+    return {**common.versions(), "soromox": soromox.__version__}
+
+
+def table(cfg, metrics, gains, sweeps, tuned) -> str:
+    r, ref = cfg.robot, cfg.reference
+    kappa = ", ".join(f"{k:g}" for k in ref.curvature)
+    lines = [
+        f"# SMC and GD-SMC on a {r.segments}-segment SoRoMoX planar PCS rod",
+        "",
+        f"Bending step from the straight rod to κ = ({kappa}) 1/m per segment at t = 0, "
+        f"{ref.t1:g} s; segments {r.length:g} m × r {r.radius:g} m, ρ {r.density:g} kg/m³, "
+        f"E {r.young_modulus:g} Pa, ν {r.poisson_ratio:g}, damping {r.damping:g} Pa s; "
+        f"solver {cfg.solver.name}. GD-SMC: {len(tuned.history)} tuning steps, "
+        f"cost {tuned.history[0]:.4g} -> {min(tuned.history):.4g}.",
+        "",
+        "| controller | λ (mean) | K bending, segment 1 | cost | RMS error | overshoot % "
+        "| final tip error [mm] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name in CONTROLLERS:
+        m, g = metrics[name], gains[name]
+        lines.append(
+            f"| {LABELS[name]} | {float(np.mean(g['lam'])):.4g} | {float(g['K'][0]):.3g} | "
+            f"{m['cost']:.4g} | {m['rms_error']:.3g} | {m['overshoot_pct']:.3g} | "
+            f"{m['final_tip_error_mm']:.3g} |"
+        )
+    sw = cfg.sweep
+    lines += [
+        "",
+        f"Robustness: {sw.n} robots per cell, each link's density, stiffness and damping "
+        f"scaled by U[{1 - sw.uncertainty:g}, {1 + sw.uncertainty:g}], nominal model in the "
+        "controller; input noise relative to the undisturbed generalized forces.",
+        "",
+        "| controller | noise | failed | RMS error p50 [p5, p95] | overshoot % p50 [p5, p95] "
+        "| cost mean |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name in CONTROLLERS:
+        for level, s in sweeps[name].items():
+            e, o = s["rms_error"], s["overshoot_pct"]
+            lines.append(
+                f"| {LABELS[name]} | {level} | {s['n_failed']} / {s['n_ok'] + s['n_failed']} | "
+                f"{e['p50']:.3g} [{e['p5']:.3g}, {e['p95']:.3g}] | "
+                f"{o['p50']:.3g} [{o['p5']:.3g}, {o['p95']:.3g}] | {s['cost']['mean']:.4g} |"
+            )
+    lines.append("")
+    return "\n".join(lines)
+
+
+def figures(cfg, plant, ref, runs, arrays, path):
+    """backbone.png, strains.png, tip.png, box_rms_error.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = {"smc": "tab:orange", "gdsmc": "tab:blue"}
+    t1 = cfg.reference.t1
+    goal = np.asarray(plant.backbone(ref.qf))
+    segs = cfg.robot.segments
+
+    # the backbone at several instants, both controllers side by side
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4.8), sharey=True, constrained_layout=True)
+    instants = np.linspace(0.0, t1, cfg.snapshots)
+    for ax, name in zip(axes, CONTROLLERS, strict=True):
+        traj = runs[name]
+        ts = np.asarray(traj.ts)
+        idx = [int(np.argmin(np.abs(ts - t))) for t in instants]
+        shapes = np.asarray(plant.backbone(traj.q[np.asarray(idx)]))
+        cmap = plt.get_cmap("viridis")
+        for j, (i, shape) in enumerate(zip(idx, shapes, strict=True)):
+            ax.plot(
+                1e3 * shape[:, 1],
+                1e3 * shape[:, 2],
+                color=cmap(j / (len(idx) - 1)),
+                label=f"t = {ts[i]:.2g} s",
+            )
+        ax.plot(1e3 * goal[:, 1], 1e3 * goal[:, 2], "k--", lw=1.5, label="target")
+        ax.plot([0], [0], "ks", ms=6)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [mm]")
+        ax.set_title(LABELS[name])
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("y [mm]")
+    axes[1].legend(fontsize=8, loc="lower left")
+    fig.suptitle("Backbone (SoRoMoX forward kinematics) during the bending step")
+    fig.savefig(path("backbone.png"), dpi=110)
+    plt.close(fig)
+
+    # strain tracking: one row per strain type, one column per segment
+    names = cfg.robot.strains()
+    per = len(names)
+    fig, axes = plt.subplots(
+        per,
+        segs,
+        figsize=(4.2 * segs, 2.4 * per + 0.6),
+        sharex=True,
+        constrained_layout=True,
+        squeeze=False,
+    )
+    qf = np.asarray(ref.qf)
+    for name in CONTROLLERS:
+        traj = runs[name]
+        ts, q = np.asarray(traj.ts), np.asarray(traj.q)
+        for seg in range(segs):
+            for k in range(per):
+                axes[k][seg].plot(ts, q[:, per * seg + k], color=colors[name], label=LABELS[name])
+    for seg in range(segs):
+        for k in range(per):
+            ax = axes[k][seg]
+            ax.axhline(qf[per * seg + k], color="k", ls="--", lw=1, label="target")
+            ax.set_title(f"segment {seg + 1}: {names[k]}", fontsize=9)
+            ax.grid(alpha=0.3)
+        axes[-1][seg].set_xlabel("t [s]")
+    for k in range(per):
+        axes[k][0].set_ylabel(names[k] + (" [1/m]" if k == 0 else ""))
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle("Strain tracking")
+    fig.savefig(path("strains.png"), dpi=110)
+    plt.close(fig)
+
+    # the tip: its path in the plane, and its distance to the target tip over time
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 4.2), constrained_layout=True)
+    tip_goal = goal[-1]
+    for name in CONTROLLERS:
+        tip = np.asarray(plant.tip_poses(runs[name]))
+        ts = np.asarray(runs[name].ts)
+        ax.plot(1e3 * tip[:, 1], 1e3 * tip[:, 2], color=colors[name], label=LABELS[name])
+        dist = np.linalg.norm(tip[:, 1:] - tip_goal[1:], axis=1)
+        ax2.semilogy(ts, 1e3 * np.maximum(dist, 1e-9), color=colors[name], label=LABELS[name])
+    ax.plot(1e3 * tip_goal[1], 1e3 * tip_goal[2], "k*", ms=12, label="target tip")
+    ax.plot(0, 1e3 * cfg.robot.segments * cfg.robot.length, "ko", ms=5, label="start (straight)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("y [mm]")
+    ax.set_title("tip path")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax2.set_xlabel("t [s]")
+    ax2.set_ylabel("distance to the target tip [mm]")
+    ax2.set_title("tip position error")
+    ax2.grid(alpha=0.3, which="both")
+    fig.savefig(path("tip.png"), dpi=110)
+    plt.close(fig)
+
+    # box plots over the sweep
+    levels = cfg.sweep.levels
+    fig, axes = plt.subplots(
+        1,
+        len(levels),
+        figsize=(4 * len(levels), 4.5),
+        sharey=True,
+        constrained_layout=True,
+        squeeze=False,
+    )
+    for ax, level in zip(axes[0], levels, strict=True):
+        data, ticks = [], []
+        for name in CONTROLLERS:
+            ok = arrays[f"{name}/{level:g}/ok"]
+            v = arrays[f"{name}/{level:g}/rms_error"][ok]
+            data.append(v[np.isfinite(v)])
+            ticks.append(f"{LABELS[name]}\n{int((~ok).sum())} failed")
+        ax.boxplot(data, showfliers=True)
+        ax.set_yscale("log")
+        ax.set_xticks(range(1, len(CONTROLLERS) + 1), ticks)
+        ax.set_title(f"noise level {level:g}")
+        ax.grid(alpha=0.3, axis="y")
+    axes[0][0].set_ylabel("RMS strain tracking error")
+    fig.suptitle(
+        f"{cfg.sweep.n} robots, density, stiffness and damping ±{100 * cfg.sweep.uncertainty:g}%"
+    )
+    fig.savefig(path("box_rms_error.png"), dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (ValueError, FileExistsError) as err:
+        raise SystemExit(f"error: {err}") from None
