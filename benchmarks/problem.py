@@ -48,47 +48,29 @@ def tune_gradient(arm, ref, ctrl, t1=T1, workers=None, mode=None):
     the code `tune` runs: `mode` "forward" (the default, `AUTODIFF_MODE`: 12 tangents in
     `workers` groups side by side), "reverse" or "fd" (25 solves in `workers` groups);
     `workers` default `gdsmc.parallel.default_workers()`."""
-    import importlib
 
     import jax
-    import jax.numpy as jnp
 
     import gdsmc
 
-    tune = importlib.import_module("gdsmc.tune")  # the module; gdsmc.tune is the function
-    objective = tune._Objective(
-        plant=arm,
-        controller=ctrl,
-        reference=ref,
-        cost=tune.DEFAULT_COST,
-        model=None,
-        disturbance=None,
-        noise_std=None,
-        simulate_kwargs={},
-        t1=t1,
-        tunable=("lam", "K"),
-        mode=tune.AUTODIFF_MODE if mode is None else mode,
-        batch=None,
-        uncertainty=0.0,
-        noise_sample_time=0.005,
-        fd_step=tune.DEFAULT_FD_STEP,
+    objective = gdsmc.Objective(
+        arm, ctrl, ref, t1, gradient="autodiff" if mode is None else mode, workers=workers
     )
-    theta = {"lam": jnp.log(ctrl.lam), "K": jnp.log(ctrl.K)}
-    workers = gdsmc.parallel.default_workers() if workers is None else workers
+    theta = objective.params
     key = jax.random.key(0)
-    return lambda: tune._evaluate(objective, theta, key, workers)
+    return lambda: objective.evaluate(theta, key)
 
 
 def tune_layout(mode, workers):
     """How `tune` has run its `mode` gradients in this process, in words: in `workers`
     groups side by side, or, if `gdsmc.parallel.blocks_the_pool` said no for any of them
     (batched LAPACK calls), FD's points in one program and forward mode's groups one
-    after another (the rule of `tune._evaluate`)."""
+    after another (the rule of `Objective.evaluate`)."""
     import importlib
 
-    tune = importlib.import_module("gdsmc.tune")
-    fn = tune._costs if mode == "fd" else tune._tangents
-    blocked = any(b for key, b in tune._BLOCKS.items() if key[0] is fn)
+    objective = importlib.import_module("gdsmc.objective")
+    fn = objective._costs if mode == "fd" else objective._tangents
+    blocked = any(b for key, b in objective._BLOCKS.items() if key[0] is fn)
     if not blocked:
         return f"in {workers} group(s) side by side"
     return "in one program" if mode == "fd" else f"in {workers} group(s) one after another"

@@ -40,7 +40,7 @@ except ImportError as err:  # numba is the `bench` extra, not a runtime dependen
     raise SystemExit(f"benchmarks/run.py needs numba: pip install -e '.[bench]' ({err})") from err
 
 import gdsmc  # noqa: E402
-from gdsmc.simulate import DEFAULT_SAVE_POINTS, sample_condition  # noqa: E402
+from gdsmc.simulate import DEFAULT_SAVE_POINTS  # noqa: E402
 
 RTOL, ATOL = 1e-6, 1e-8
 # numba-RK4 at the 1 ms, and at 0.1 ms: with these gains the loop's fastest
@@ -334,10 +334,8 @@ def main(argv=None):
         grid = np.linspace(0.0, T1, DEFAULT_SAVE_POINTS)
         rk4_s, _, rk4 = sweep_s(n_rk4, solver=gdsmc.FixedStep(rk4_dt, hold=False), ts=grid)
     # the same samples, drawn as the sweep draws them, for the loops
-    conditions = [
-        sample_condition(arm, jax.random.fold_in(key, i), 0.2, noise.std, noise.sample_time)
-        for i in range(n_loop)
-    ]
+    drawn = gdsmc.Conditions(0.2, 0.4, noise.sample_time, noise_std=noise.std)
+    conditions = [drawn.draw(arm, key, i)[::2] for i in range(n_loop)]
     loop_n = 4
     t = time.perf_counter()
     for plant, d in conditions[:loop_n]:

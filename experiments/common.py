@@ -103,12 +103,23 @@ class TuningConfig:
 
     steps: int = 60
     """iterations"""
-    optimizer: Literal["sgd", "adam"] = "sgd"
-    """sgd: plain gradient descent as in the paper's eq 51-52"""
+    optimizer: Literal["armijo", "sgd", "adam"] = "armijo"
+    """armijo: plain gradient descent (the paper's eq 51-52) with a backtracking line
+    search (gdsmc.ArmijoDescent, tune's default); sgd: fixed-step gradient descent"""
     learning_rate: float = 0.5
-    """step size on J/J0 in log-gains"""
+    """step size on J/J0 in log-gains (armijo: the first trial step)"""
     gradient: Literal["autodiff", "forward", "reverse", "fd"] = "autodiff"
     """exact (autodiff, forward, reverse) or central finite differences (fd)"""
+
+    def build(self):
+        """The `optimizer=` for gdsmc.tune (imports lazily, like SolverConfig.build)."""
+        if self.optimizer == "armijo":
+            import gdsmc
+
+            return gdsmc.ArmijoDescent(step=self.learning_rate)
+        import optax
+
+        return getattr(optax, self.optimizer)(self.learning_rate)
 
 
 @dataclasses.dataclass(frozen=True)

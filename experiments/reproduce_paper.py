@@ -97,7 +97,6 @@ def run(cfg: Config) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
-    import optax
 
     import gdsmc
 
@@ -117,7 +116,7 @@ def run(cfg: Config) -> dict:
     sim = {"solver": solver, "rtol": cfg.solver.rtol, "atol": cfg.solver.atol}
     cost = gdsmc.TrackingCost()
     tc = cfg.tuning
-    opt = getattr(optax, tc.optimizer)(tc.learning_rate)
+    opt = tc.build()
     timings["setup"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -125,7 +125,6 @@ def main(argv: list[str] | None = None) -> dict:
         common.enable_compilation_cache()
     import jax.numpy as jnp
     import numpy as np
-    import optax
 
     import gdsmc
 
@@ -140,7 +139,7 @@ def main(argv: list[str] | None = None) -> dict:
     solver = cfg.solver.build()
     sim = {"solver": solver, "rtol": cfg.solver.rtol, "atol": cfg.solver.atol}
     par = {"workers": cfg.workers or None}
-    opt = getattr(optax, cfg.tuning.optimizer)(cfg.tuning.learning_rate)
+    opt = cfg.tuning.build()
     timings = {}
 
     t = time.perf_counter()

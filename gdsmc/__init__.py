@@ -4,18 +4,22 @@ The flow follows the paper: parameters -> arm model -> controller -> closed-loop
 simulation -> metrics and cost -> tuning -> sweeps.
 """
 
+from . import checkpoint as checkpoint
 from . import metrics as metrics
 from . import parallel as parallel
+from .conditions import Conditions as Conditions
 from .controllers import AbstractController as AbstractController
 from .controllers import ComputedTorqueController as ComputedTorqueController
 from .controllers import LinearPID as LinearPID
 from .controllers import SlidingModeController as SlidingModeController
 from .cost import TrackingCost as TrackingCost
+from .descent import ArmijoDescent as ArmijoDescent
 from .disturbances import BandLimitedWhiteNoise as BandLimitedWhiteNoise
 from .disturbances import noise_for_std as noise_for_std
 from .dynamics import ContinuumArm as ContinuumArm
 from .dynamics import Plant as Plant
 from .dynamics import forward_dynamics as forward_dynamics
+from .objective import Objective as Objective
 from .params import ArmParams as ArmParams
 from .references import AbstractReference as AbstractReference
 from .references import Sinusoid as Sinusoid

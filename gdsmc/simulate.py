@@ -21,7 +21,7 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from .controllers import AbstractController
 from .disturbances import BandLimitedWhiteNoise, noise_for_std
-from .dynamics import ContinuumArm, Plant, forward_dynamics, solve_input
+from .dynamics import Plant, forward_dynamics, solve_input
 from .linalg import matvec
 from .params import is_traced
 from .references import AbstractReference
@@ -446,36 +446,3 @@ def relative_noise(
     traj = simulate(plant, controller, reference, t1, **simulate_kwargs)
     rms = jnp.sqrt(jnp.mean(traj.u**2, axis=0))
     return noise_for_std(level * rms, sample_time, key)
-
-
-def relative_noise_std(plant, controller, reference, t1, level, sample_time, **simulate_kwargs):
-    """The per-channel std of `relative_noise` at `level` (None: no noise, None): the
-    `noise_std` that `sample_condition` draws each Monte-Carlo sample's noise with."""
-    if level is None:
-        return None
-    return relative_noise(
-        plant, controller, reference, t1, level=level, sample_time=sample_time, **simulate_kwargs
-    ).std
-
-
-def sample_condition(
-    plant: Plant,
-    key: PRNGKeyArray,
-    uncertainty: float,
-    noise_std=None,
-    noise_sample_time: float = 0.005,
-    disturbance=None,
-):
-    """One Monte-Carlo condition drawn from `key`: the plant with m, I, k, c perturbed by
-    ±`uncertainty` (`ArmParams.perturbed`; a `ContinuumArm`), and, if `noise_std` is given,
-    band-limited input noise of that std with its own key (else `disturbance`).
-
-    The one place robust tuning and sweeps draw their samples, so both see the same arms
-    and noises for the same keys.
-    """
-    k_plant, k_noise = jax.random.split(key)
-    if uncertainty:
-        plant = ContinuumArm(plant.params.perturbed(k_plant, uncertainty), plant.rotation)
-    if noise_std is not None:
-        disturbance = noise_for_std(noise_std, noise_sample_time, k_noise)
-    return plant, disturbance

@@ -1,6 +1,8 @@
-"""Monte-Carlo robustness sweeps: many noise seeds and perturbed arms, vmapped and sharded.
+"""Monte-Carlo robustness sweeps: many noise seeds and perturbed plants, vmapped and sharded.
 
-Sample i draws its perturbed arm and its noise key from `fold_in(key, i)` alone, so the
+Sample i is `Conditions.draw(plant, key, i)` (`gdsmc.conditions`, the one place a
+condition is drawn; robust tuning draws there too): its perturbed plant and its noise key
+come from `fold_in(key, i)` alone, so the
 numbers depend on (key, i) only: not on the chunk size, the device count or the process
 count (beyond rounding: XLA rounds fused multiply-adds differently for different batch
 shapes, ~1e-14 relative, which can grow to the solver tolerance where it flips an
@@ -31,12 +33,12 @@ from jax.sharding import PartitionSpec as P
 from jaxtyping import PRNGKeyArray
 
 from . import metrics as metrics_lib
+from .conditions import Conditions, as_conditions
 from .controllers import AbstractController
 from .cost import TrackingCost
-from .dynamics import ContinuumArm, Plant
+from .dynamics import Plant
 from .parallel import blocks_the_pool, check_workers, default_workers, thread_map
 from .references import AbstractReference
-from .simulate import relative_noise_std, sample_condition, simulate
 
 DEFAULT_METRICS = metrics_lib.HEADLINE_KEYS
 DEFAULT_CHUNK = 128
@@ -93,31 +95,22 @@ class _Sampler(eqx.Module):
     controller: AbstractController
     reference: AbstractReference
     model: Plant | None
-    noise_std: jax.Array | None
+    conditions: Conditions
     key: PRNGKeyArray
     cost: Callable
     simulate_kwargs: dict
     t1: float = eqx.field(static=True)
-    uncertainty: float = eqx.field(static=True)
-    noise_sample_time: float = eqx.field(static=True)
     names: tuple[str, ...] = eqx.field(static=True)
 
     def __call__(self, index):
-        plant, noise = sample_condition(
+        traj = self.conditions.run(
             self.plant,
-            jax.random.fold_in(self.key, index),
-            self.uncertainty,
-            self.noise_std,
-            self.noise_sample_time,
-        )
-        traj = simulate(
-            plant,
             self.controller,
             self.reference,
             self.t1,
+            self.key,
+            index,
             model=self.model,
-            disturbance=noise,
-            throw=False,
             **self.simulate_kwargs,
         )
         m = metrics_lib.summary(traj, self.reference)
@@ -150,6 +143,7 @@ def sweep(
     *,
     n: int,
     key: PRNGKeyArray,
+    conditions: Conditions | None = None,
     uncertainty: float = 0.0,
     noise_level: float | None = None,
     noise_sample_time: float = 0.005,
@@ -170,11 +164,13 @@ def sweep(
     - `plant`, `controller`, `reference`, `t1`: the closed loop (extra keywords go to
       `simulate`).
     - `n`: number of samples; `key`: the sweep's PRNG key.
-    - `uncertainty`: sample i's plant has m, I, k, c scaled by U[1-rel, 1+rel]
-      (`ArmParams.perturbed`; needs a `ContinuumArm`). The controller's `model` defaults to
-      the nominal `plant` then (the paper's partly uncertain arm).
-    - `noise_level`: if set, sample i gets band-limited input noise with std = level ×
-      RMS of u in the nominal undisturbed loop (`relative_noise`), its own key.
+    - `conditions`: a `gdsmc.Conditions`, what varies between samples: sample i is
+      `conditions.draw(plant, key, i)` (its plant, the controller's model, its noise). The
+      shorthands `uncertainty` (the plant's `perturbed(key, rel)`: for a `ContinuumArm`,
+      m, I, k, c scaled by U[1-rel, 1+rel]), `noise_level` (band-limited input noise with
+      std = level × RMS of u in the nominal undisturbed loop, `relative_noise`) and
+      `noise_sample_time` build one. With a perturbed plant the controller's model is the
+      nominal `plant` (the paper's partly uncertain arm) unless `model` is given.
     - `chunk`: samples per compiled batch (default 128, or fewer so that every worker
       gets one; rounded up to a multiple of the device count): memory is O(chunk), not
       O(n).
@@ -200,10 +196,8 @@ def sweep(
     """
     if int(n) < 1:
         raise ValueError(f"sweep: n must be >= 1, got {n}")
-    if not 0 <= float(uncertainty) < 1:
-        raise ValueError(f"sweep: uncertainty must be in [0, 1), got {uncertainty}")
-    if noise_level is not None and not float(noise_level) >= 0:
-        raise ValueError(f"sweep: noise_level must be >= 0, got {noise_level}")
+    conditions = as_conditions("sweep", conditions, uncertainty, noise_level, noise_sample_time)
+    conditions.check(plant, reference.q0)
     if chunk is not None and int(chunk) < 1:
         raise ValueError(f"sweep: chunk must be >= 1, got {chunk}")
     if workers is not None:
@@ -215,8 +209,6 @@ def sweep(
                 f"sweep: unknown metric {name!r}; choose from "
                 f"{[k for k in metrics_lib.SUMMARY_KEYS if k != 'rms_error_joint']}"
             )
-    if uncertainty and not isinstance(plant, ContinuumArm):
-        raise ValueError("sweep: uncertainty needs a ContinuumArm plant")
     if distributed:
         jax.distributed.initialize()
     devices = jax.devices() if devices is None else list(devices)
@@ -230,25 +222,13 @@ def sweep(
     chunk = min(DEFAULT_CHUNK, -(-n // workers)) if chunk is None else int(chunk)
     chunk = min(chunk, -(-n // ndev) * ndev)
     chunk = -(-chunk // ndev) * ndev
-    if uncertainty and model is None:
-        model = plant
-    noise_std = relative_noise_std(
-        plant, controller, reference, t1, noise_level, noise_sample_time, **simulate_kwargs
+    conditions = conditions.calibrated(
+        plant, controller, reference, t1, model=model, **simulate_kwargs
     )
     sampler = _Sampler(
-        plant,
-        controller,
-        reference,
-        model,
-        noise_std,
-        key,
-        cost,
-        simulate_kwargs,
-        float(t1),
-        float(uncertainty),
-        float(noise_sample_time),
-        names,
-    )
+        plant, controller, reference, model, conditions, key, cost, simulate_kwargs,
+        float(t1), names,
+    )  # fmt: skip
     report = _progress(progress, n)
     sharding = NamedSharding(mesh, P("samples"))
 

@@ -79,10 +79,21 @@ def test_noise_free_chunks_run_one_at_a_time(chunks_at_once):
     assert chunks_at_once == [1]
 
 
-def test_progress_counts_the_chunks_in_order():
+def test_progress_counts_the_chunks_in_order_and_chunks_change_only_rounding(result):
+    """Chunks of 3 (the last padded) report in order, and give the samples of the chunk-4
+    sweep to rounding: XLA rounds batches of 3 and 4 differently (~1e-14), which can flip
+    an adaptive step and grow to the solver's tolerance (README: the bound stated)."""
     calls = []
-    run(chunk=3, workers=2, progress=lambda done, n: calls.append((done, n)))
+    r3 = run(chunk=3, workers=2, progress=lambda done, n: calls.append((done, n)))
     assert calls == [(3, N), (6, N), (N, N)]
+    np.testing.assert_array_equal(r3.ok, result.ok)
+    worst = 0.0
+    for name, values in result.metrics.items():
+        ok = result.ok & np.isfinite(values)
+        rel = np.abs(r3.metrics[name][ok] - values[ok]) / np.maximum(np.abs(values[ok]), 1e-300)
+        worst = max(worst, float(rel.max(initial=0.0)))
+    print(f"chunk 3 vs 4: max relative difference of the metrics {worst:.1e}")
+    assert worst < 1e-6
 
 
 def test_some_samples_fail_and_are_masked(result):

@@ -15,7 +15,6 @@ history, trace-count, bounds, FD-comparison and checkpoint tests at once.
 
 import importlib
 import os
-import pickle
 import shutil
 
 import diffrax
@@ -201,7 +200,7 @@ def tuned(tmp_path_factory):
     """One run from the poor start, shared by several tests: bounds on λ, a checkpoint
     every 4 iterations, and a copy of the checkpoint taken mid-run by the callback."""
     folder = tmp_path_factory.mktemp("tune")
-    path, mid = folder / "run.pkl", folder / "mid.pkl"
+    path, mid = folder / "run.ckpt", folder / "mid.ckpt"
     seen = []
 
     def callback(it, cost, ctrl):
@@ -324,7 +323,7 @@ def _same_history(a, b):
 @pytest.fixture
 def groups_at_once(monkeypatch):
     """(groups, workers) of each gradient's `thread_map` in `tune`."""
-    module = importlib.import_module("gdsmc.tune")  # gdsmc.tune is the function
+    module = importlib.import_module("gdsmc.objective")
     seen, thread_map = [], module.thread_map
 
     def spy(fn, items, workers):
@@ -350,10 +349,9 @@ def test_tangent_groups_side_by_side_fd_points_in_one_program(groups_at_once):
 def test_checkpoints_resume_exactly(tuned):
     r, folder = tuned["result"], tuned["folder"]
     # Atomic writes: nothing but the checkpoint (and the test's copy) in the folder.
-    assert sorted(os.listdir(folder)) == ["mid.pkl", "run.pkl"]
+    assert sorted(os.listdir(folder)) == ["mid.ckpt", "run.ckpt"]
     # The mid-run copy holds iteration RESUME_FROM - 1 (a multiple of checkpoint_every).
-    with open(tuned["mid"], "rb") as f:
-        assert int(pickle.load(f)["iteration"]) == RESUME_FROM - 1
+    assert gdsmc.checkpoint.read_header(tuned["mid"])["iteration"] == RESUME_FROM - 1
     resumed = gdsmc.tune(
         ARM,
         POOR,
@@ -374,7 +372,7 @@ def test_checkpoints_resume_exactly(tuned):
     assert resumed.best_cost == r.best_cost and resumed.initial_cost == r.initial_cost
     # Same problem structure as `tuned`: the compiled objective is reused, not retraced.
     assert resumed.traces == 0
-    assert sorted(os.listdir(folder)) == ["mid.pkl", "run.pkl"]
+    assert sorted(os.listdir(folder)) == ["mid.ckpt", "run.ckpt"]
     # The last iteration (15, not a multiple of checkpoint_every) was written too: resuming
     # the finished run does nothing and returns the same result.
     done = gdsmc.tune(
@@ -444,12 +442,15 @@ def test_nan_steps_are_rejected_then_tuning_stops():
 
 # --- robust tuning ----------------------------------------------------------------------
 
+# θ gains of 1 (not the working 0.5, 0.2, 0.1): with the nominal model on a ±20% arm and
+# 40% noise, the softer θ3 loop leaves the admissible set on some samples.
+ROBUST_CTRL = gdsmc.SlidingModeController(lam=5.0, K=jnp.array([20.0, 20, 20, 1, 1, 1]), phi=0.2)
 ROBUST = dict(batch=2, uncertainty=0.2, noise_level=0.4, steps=2, key=jax.random.key(7))
 
 
 @pytest.fixture(scope="module")
 def resampled():
-    return gdsmc.tune(ARM, WORKING, REF, T1, resample=True, **ROBUST, **TUNE_KW)
+    return gdsmc.tune(ARM, ROBUST_CTRL, REF, T1, resample=True, **ROBUST, **TUNE_KW)
 
 
 def test_robust_tuning_resampled(resampled):
@@ -462,18 +463,77 @@ def test_robust_tuning_resampled(resampled):
         assert not np.array_equal(g[-1], g[0])  # it moved
 
 
+def test_robust_batches_are_the_sweeps_samples(resampled):
+    """The contract between tune and sweep: iteration k's batch is exactly
+    `sweep(n=batch, key=fold_in(key, k))`'s samples, at iteration k's gains, with the same
+    noise calibration (at the initial gains) and the nominal arm as the controller's
+    model. Checked at the start (k = 0) and after the first accepted step (k = 1: the
+    default Armijo rule compares its trial on batch 0, then evaluates batch 1)."""
+    r = resampled
+    for k in (0, 1):
+        ctrl = eqx.tree_at(
+            lambda c: (c.lam, c.K),
+            ROBUST_CTRL,
+            (jnp.asarray(r.history["lam"][k]), jnp.asarray(r.history["K"][k])),
+        )
+        # the noise is calibrated at the initial controller: pass that one's calibration
+        noise_std = gdsmc.Conditions(0.2, 0.4).calibrated(ARM, ROBUST_CTRL, REF, T1, ts=TS)
+        res = gdsmc.sweep(
+            ARM, ctrl, REF, T1, n=ROBUST["batch"], key=jax.random.fold_in(ROBUST["key"], k),
+            conditions=noise_std, cost=COST, ts=TS, workers=2,
+        )  # fmt: skip
+        assert np.all(res.ok)
+        mean = float(np.mean(res.metrics["cost"]))
+        print(f"iteration {k}: tune {r.history['cost'][k]:.12g}, sweep {mean:.12g}")
+        assert rel_err(r.history["cost"][k], mean) < 1e-6
+
+
+def test_robust_tuning_controller_sees_the_nominal_model(resampled):
+    """With uncertainty, each sample's controller uses the nominal arm as its model (the
+    paper's partly uncertain arm), not the perturbed arm it drives. Batch 0, sample 0
+    without noise: tune's cost equals the nominal-model run's, and is far from the
+    perfect-model run's (what tuning used before gdsmc.Conditions)."""
+    batch0 = dict(batch=1, uncertainty=0.2, steps=0, key=ROBUST["key"])
+    r = gdsmc.tune(ARM, ROBUST_CTRL, REF, T1, **batch0, **TUNE_KW)
+    sample_key = jax.random.split(jax.random.fold_in(jax.random.fold_in(ROBUST["key"], 0), 0))[0]
+    plant = ARM.perturbed(sample_key, 0.2)
+    ctrl = r.controller  # steps=0: the start, broadcast
+    nominal = COST(gdsmc.simulate(plant, ctrl, REF, T1, model=ARM, ts=TS), REF)
+    perfect = COST(gdsmc.simulate(plant, ctrl, REF, T1, ts=TS), REF)
+    print(f"tune {r.initial_cost:.10g}, nominal model {nominal:.10g}, perfect {perfect:.10g}")
+    assert rel_err(r.initial_cost, float(nominal)) < 1e-9
+    assert rel_err(r.initial_cost, float(perfect)) > 1e-3
+
+
 def test_robust_tuning_fixed_sample_is_deterministic(resampled):
     """resample=False keeps one sample: with the gains held (learning rate 0), every
     iteration evaluates exactly the same objective; and its first sample is the resampled
     run's first one."""
     r = gdsmc.tune(
-        ARM, WORKING, REF, T1, resample=False, optimizer=optax.sgd(0.0), **ROBUST, **TUNE_KW
+        ARM, ROBUST_CTRL, REF, T1, resample=False, optimizer=optax.sgd(0.0), **ROBUST, **TUNE_KW
     )
     assert np.all(np.isfinite(r.history["cost"]))
     np.testing.assert_array_equal(r.history["cost"], np.full(3, r.initial_cost))
     # `resample` and the optimizer live outside the compiled objective: no retrace.
     assert resampled.traces <= 1 and r.traces == 0
     np.testing.assert_allclose(r.initial_cost, resampled.initial_cost, rtol=1e-12)
+
+
+# --- the default step rule ----------------------------------------------------------------
+
+
+def test_default_tuner_converges_from_a_poor_start():
+    """Issue 15's poor start, with nothing but `steps` set: λ = 0.8, K = 0.05 on every
+    coordinate, φ = 0.5, the 2 s step test, `TrackingCost()`. The default (gradient
+    descent with an Armijo line search) must reach half the initial cost in 25 steps
+    (the old default sgd(0.5) reached 0.84x), and lower it at every accepted step."""
+    poor = gdsmc.SlidingModeController(lam=0.8, K=jnp.full(6, 0.05), phi=0.5)
+    r = gdsmc.tune(ARM, poor, REF, 2.0, steps=25, progress=False)
+    cost = r.history["cost"]
+    print(f"poor start: {cost[-1] / cost[0]:.3f} of the initial cost after 25 steps")
+    assert r.message == "completed 25 iterations"
+    assert cost[-1] <= 0.5 * cost[0]
+    assert np.all(np.diff(cost) < 0)
 
 
 # --- bad input ----------------------------------------------------------------------------
@@ -491,6 +551,12 @@ def test_robust_tuning_fixed_sample_is_deterministic(resampled):
         (dict(batch=0), "batch must be >= 1"),
         (dict(workers=0), "workers must be an integer >= 1, got 0"),
         (dict(workers=1.5), "workers must be an integer >= 1, got 1.5"),
+        (dict(uncertainty=1.0), r"Conditions.uncertainty must be in \[0, 1\), got 1.0"),
+        (dict(noise_level=-0.1), "Conditions.noise_level must be None or >= 0, got -0.1"),
+        (dict(noise_sample_time=0.0), "Conditions.noise_sample_time must be > 0, got 0.0"),
+        (dict(optimizer="adam"), "optimizer must be None, an optax"),
+        (dict(bounds={"lam": (2.0, 1.0)}), "0 < low < high"),
+        (dict(max_retries=-1), "max_retries must be >= 0"),
     ],
 )
 def test_bad_input(kwargs, match):

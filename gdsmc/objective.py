@@ -1,0 +1,410 @@
+"""The tuning objective and its exact gradient, as a public piece (PAPER.md §3's F).
+
+`Objective(plant, controller, reference, t1, ...)` is J(params) = the mean cost of the
+closed loop over a batch of Monte-Carlo conditions (`gdsmc.Conditions`; one nominal run
+without them), as a function of the controller's tunable parameters in an unbounded
+parametrisation:
+
+- a positive parameter (gains, slopes, boundary layers) as x = log(value), so any step
+  keeps it positive;
+- a parameter its module declares bounded, in `intervals: ClassVar[dict[str, (lo, hi)]]`
+  (an exponent γ in (0, 1), say), as x = logit((value - lo) / (hi - lo)), so any step keeps
+  it inside the open interval.
+
+Tunable names are attribute paths into the controller: `"lam"`, `"K"` (the paper's
+controller), or dotted, `"surface.lam"`, `"reaching.k1"`. Scalars are broadcast to one value
+per coordinate first.
+
+`value(params, key)` and `value_and_grad(params, key)` compile once per problem structure
+(across `Objective`s), and `key` picks the batch of conditions (`Conditions.draw(plant,
+key, i)`, i < batch), so a user's own optax loop is a few lines (README, "Your own tuning
+loop").
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Sequence
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+from jaxtyping import PRNGKeyArray
+
+from .conditions import Conditions
+from .cost import TrackingCost
+from .dynamics import Plant
+from .parallel import blocks_the_pool, check_workers, default_workers, thread_map
+from .references import AbstractReference
+
+GRADIENTS = ("autodiff", "forward", "reverse", "fd")
+# "autodiff" resolves to the mode that makes a tuning run fastest for the 12 gains of the
+# default arm (benchmarks/run.py, the `gradient` records of benchmarks/latest-full.json):
+# forward mode, its tangents in `workers` groups side by side.
+AUTODIFF_MODE = "forward"
+# Central finite differences in the unbounded parameters: 1e-5 balances truncation (~h²)
+# against the adaptive solver's tolerance-level noise (~rtol / h) at the default rtol = 1e-6.
+DEFAULT_FD_STEP = 1e-5
+DEFAULT_COST = TrackingCost()
+_TRACES = [0]  # objective traces, process-wide: TuneResult.traces is a call's share
+
+
+def get_path(obj, path: str):
+    """`obj.a.b` for path "a.b"."""
+    return functools.reduce(getattr, path.split("."), obj)
+
+
+def interval(controller, path: str) -> tuple[float, float] | None:
+    """The open interval the parameter at `path` must stay in, as its owning module
+    declares it (`intervals` class variable), or None: a positive parameter."""
+    *owner, name = path.split(".")
+    module = get_path(controller, ".".join(owner)) if owner else controller
+    return dict(getattr(type(module), "intervals", {})).get(name)
+
+
+def to_unbounded(value, bounds):
+    """log(value), or logit of value's place in `bounds`."""
+    if bounds is None:
+        return jnp.log(value)
+    lo, hi = bounds
+    p = (value - lo) / (hi - lo)
+    return jnp.log(p) - jnp.log1p(-p)
+
+
+def from_unbounded(x, bounds):
+    """The inverse of `to_unbounded`."""
+    if bounds is None:
+        return jnp.exp(x)
+    lo, hi = bounds
+    return lo + (hi - lo) * jax.nn.sigmoid(x)
+
+
+def check_tunable(where: str, controller, tunable) -> tuple[str, ...]:
+    """`tunable` as a tuple of paths to floating array fields inside their domain, or a
+    `ValueError` naming `where`, the path and the value."""
+    if isinstance(tunable, str) or not tunable:
+        raise ValueError(
+            f"{where}: tunable must be a non-empty tuple of field names, got {tunable!r}"
+        )
+    tunable = tuple(tunable)
+    for path in tunable:
+        try:
+            value = get_path(controller, path)
+        except AttributeError:
+            value = None
+        if not isinstance(value, jax.Array) or not jnp.issubdtype(value.dtype, jnp.floating):
+            raise ValueError(
+                f"{where}: tunable field {path!r} is not an array field of "
+                f"{type(controller).__name__}"
+            )
+        v, bounds = np.asarray(value), interval(controller, path)
+        lo, hi = (0.0, np.inf) if bounds is None else bounds
+        if not np.all((v > lo) & (v < hi)):
+            space = "> 0 to tune in log space" if bounds is None else f"inside ({lo}, {hi})"
+            raise ValueError(f"{where}: tunable field {path!r} must be {space}, got {v.tolist()}")
+    return tunable
+
+
+def _broadcast(controller, tunable, n):
+    return eqx.tree_at(
+        lambda c: [get_path(c, p) for p in tunable],
+        controller,
+        [jnp.broadcast_to(get_path(controller, p), (n,)) for p in tunable],
+    )
+
+
+class _Problem(eqx.Module):
+    """The objective as a pytree, so that its programs compile once per problem
+    structure, across `Objective`s and `tune` calls."""
+
+    plant: Plant
+    controller: eqx.Module
+    reference: AbstractReference
+    cost: Callable
+    model: Plant | None
+    disturbance: eqx.Module | None
+    conditions: Conditions
+    simulate_kwargs: dict
+    t1: float = eqx.field(static=True)
+    tunable: tuple[str, ...] = eqx.field(static=True)
+    intervals: tuple = eqx.field(static=True)
+    mode: str = eqx.field(static=True)
+    batch: int | None = eqx.field(static=True)
+
+    def controller_at(self, theta):
+        """The controller with the tunable parameters at unbounded values `theta`."""
+        pairs = zip(self.tunable, self.intervals, strict=True)
+        values = [from_unbounded(theta[p], b) for p, b in pairs]
+        return eqx.tree_at(
+            lambda c: [get_path(c, p) for p in self.tunable], self.controller, values
+        )
+
+    def loss(self, theta, key, adjoint=None):
+        """(mean cost, all solves ok) at `theta`, conditions drawn from `key`."""
+        _TRACES[0] += 1  # runs only while tracing
+        ctrl = self.controller_at(theta)
+        if adjoint is None:
+            forward = self.mode == "forward"
+            adjoint = diffrax.ForwardMode() if forward else diffrax.RecursiveCheckpointAdjoint()
+
+        def one(i):
+            traj = self.conditions.run(
+                self.plant,
+                ctrl,
+                self.reference,
+                self.t1,
+                key,
+                i,
+                model=self.model,
+                disturbance=self.disturbance,
+                adjoint=adjoint,
+                **self.simulate_kwargs,
+            )
+            return self.cost(traj, self.reference), traj.ok
+
+        if self.batch is None:
+            return one(0)
+        c, ok = jax.vmap(one)(jnp.arange(self.batch, dtype=jnp.int32))
+        return jnp.mean(c), jnp.all(ok)
+
+
+@eqx.filter_jit
+def _value(problem: _Problem, theta, key):
+    return problem.loss(theta, key, diffrax.RecursiveCheckpointAdjoint())
+
+
+@eqx.filter_jit
+def _reverse(problem: _Problem, theta, key):
+    """(cost, gradient, ok) in reverse mode."""
+    (c, ok), g = jax.value_and_grad(problem.loss, has_aux=True)(theta, key)
+    return c, ravel_pytree(g)[0], ok
+
+
+@eqx.filter_jit
+def _tangents(problem: _Problem, theta, key, V):
+    """(cost, ok, V @ gradient) in forward mode: one tangent per row of V, through one
+    solve (`jax.jacfwd` is this with V = I)."""
+    flat, unravel = ravel_pytree(theta)
+
+    def one(v):
+        (c, ok), (dc, _) = jax.jvp(lambda x: problem.loss(unravel(x), key), (flat,), (v,))
+        return c, ok, dc
+
+    return jax.vmap(one, out_axes=(None, None, 0))(V)
+
+
+@eqx.filter_jit
+def _costs(problem: _Problem, theta, X, key):
+    """(costs, oks) at the parameters in the rows of X (flattened like `theta`), vmapped
+    (finite differences)."""
+    _, unravel = ravel_pytree(theta)
+    return jax.vmap(lambda x: problem.loss(unravel(x), key))(X)
+
+
+def _groups(X, workers):
+    """The rows of X (numpy) in `workers` groups of one size, the last padded with its
+    own last row, so that one compiled program serves every group."""
+    size = -(-X.shape[0] // workers)
+    pad = np.repeat(X[-1:], size * workers - X.shape[0], axis=0)
+    return list(np.concatenate([X, pad]).reshape(workers, size, X.shape[1]))
+
+
+def _unflatten(theta, flat):
+    """The flat numpy vector as numpy arrays of `theta`'s pytree structure and shapes."""
+    leaves, tree = jax.tree.flatten(theta)
+    cuts = np.cumsum([leaf.size for leaf in leaves])[:-1]
+    parts = np.split(np.asarray(flat), cuts)
+    return jax.tree.unflatten(
+        tree, [p.reshape(leaf.shape) for p, leaf in zip(parts, leaves, strict=True)]
+    )
+
+
+_BLOCKS: dict = {}  # (program, argument structure and shapes) -> blocks_the_pool
+
+
+def _side_by_side(fn, *args) -> bool:
+    """Whether `fn`'s program on `args` may run side by side with another
+    (`parallel.blocks_the_pool`), checked once a structure."""
+    leaves, tree = jax.tree.flatten(args)
+    key = (fn, tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves))
+    if key not in _BLOCKS:
+        _BLOCKS[key] = blocks_the_pool(fn.lower(*args).as_text())
+    return not _BLOCKS[key]
+
+
+def _forward(problem, theta, key, flat, workers):
+    P = flat.size
+    groups = _groups(np.eye(P, dtype=flat.dtype), min(workers, P))
+    at_once = workers if _side_by_side(_tangents, problem, theta, key, groups[0]) else 1
+    outs = list(thread_map(lambda V: _tangents(problem, theta, key, V), groups, at_once))
+    g = np.concatenate([np.asarray(o[2]) for o in outs])[:P]
+    return outs[0][0], g, all(bool(o[1]) for o in outs)
+
+
+def _finite_differences(problem, theta, key, flat, workers, h):
+    P = flat.size
+    steps = h * np.eye(P, dtype=flat.dtype)
+    points = np.concatenate([flat[None], flat[None] + steps, flat[None] - steps])
+    # checked on all the points in one program, which is what runs if the groups may not
+    # run side by side (one vmapped program is faster than its groups in turn)
+    whole = _side_by_side(_costs, problem, theta, points, key)
+    groups = _groups(points, min(workers, len(points)) if whole else 1)
+    outs = list(thread_map(lambda X: _costs(problem, theta, X, key), groups, workers))
+    cs = np.concatenate([np.asarray(o[0]) for o in outs])[: len(points)]
+    ok = bool(np.all(np.concatenate([np.asarray(o[1]) for o in outs])[: len(points)]))
+    return cs[0], (cs[1 : 1 + P] - cs[1 + P :]) / (2 * h), ok
+
+
+class Objective:
+    """J(params): the cost of the closed loop, averaged over Monte-Carlo conditions, as a
+    differentiable function of the controller's tunable parameters.
+
+    **Arguments:**
+    - `plant`, `controller`, `reference`, `t1`, `model`, `disturbance`: the closed loop,
+      as for `simulate` (extra keywords go to `simulate`).
+    - `cost`: a scalar function of (trajectory, reference); default `TrackingCost()`.
+    - `tunable`: attribute paths of the tuned parameters (`"lam"`, `"surface.lam"`, ...):
+      floating arrays inside their domain (positive, or inside their module's declared
+      `intervals`).
+    - `conditions`: a `gdsmc.Conditions` (default: none, the nominal loop). Its noise is
+      calibrated here, once, at the given controller.
+    - `batch`: conditions per evaluation (sample i < batch of `key`'s draw); default 1 if
+      `conditions` vary, else None (one nominal run).
+    - `gradient`: `"autodiff"` (= `AUTODIFF_MODE`), `"forward"` (`jax.jvp` through
+      diffrax `ForwardMode`, the tangents in `workers` groups side by side), `"reverse"`
+      (`jax.grad`, diffrax `RecursiveCheckpointAdjoint`) or `"fd"` (central finite
+      differences with step `fd_step`: the paper-style baseline).
+    - `workers`: groups computed side by side from host threads (`gdsmc.parallel`);
+      default `default_workers()`.
+
+    **Attributes and methods:** `params` (dict path -> unbounded array, at the given
+    controller), `controller(params)`, `value(params, key)`, `value_and_grad(params, key)`
+    (exact for the autodiff modes; raise `RuntimeError` if a solve fails or a value is
+    non-finite), and `evaluate(params, key) -> (cost, grad, ok)` that reports instead of
+    raising. Gradients are with respect to the unbounded params.
+    """
+
+    def __init__(
+        self,
+        plant: Plant,
+        controller: eqx.Module,
+        reference: AbstractReference,
+        t1: float,
+        *,
+        cost: Callable = DEFAULT_COST,
+        tunable: Sequence[str] = ("lam", "K"),
+        conditions: Conditions | None = None,
+        batch: int | None = None,
+        gradient: str = "autodiff",
+        model: Plant | None = None,
+        disturbance: eqx.Module | None = None,
+        fd_step: float = DEFAULT_FD_STEP,
+        workers: int | None = None,
+        **simulate_kwargs,
+    ):
+        where = "Objective"
+        tunable = check_tunable(where, controller, tunable)
+        if gradient not in GRADIENTS:
+            raise ValueError(f"{where}: gradient must be one of {GRADIENTS}, got {gradient!r}")
+        if batch is not None and (isinstance(batch, bool) or int(batch) != batch or batch < 1):
+            raise ValueError(f"{where}: batch must be >= 1, got {batch!r}")
+        if not (np.isfinite(fd_step) and fd_step > 0):
+            raise ValueError(f"{where}: fd_step must be > 0, got {fd_step!r}")
+        conditions = Conditions() if conditions is None else conditions
+        if not isinstance(conditions, Conditions):
+            raise ValueError(f"{where}: conditions must be a gdsmc.Conditions, got {conditions!r}")
+        conditions.check(plant, reference.q0)
+        if conditions.noise_level is not None and disturbance is not None:
+            raise ValueError(f"{where}: pass a noise_level or a disturbance, not both")
+        self.workers = default_workers() if workers is None else check_workers(where, workers)
+        self.fd_step = float(fd_step)
+        controller = _broadcast(controller, tunable, reference.q0.shape[0])
+        conditions = conditions.calibrated(
+            plant, controller, reference, t1, model=model, **simulate_kwargs
+        )
+        if batch is None and conditions.random:
+            batch = 1
+        self._problem = _Problem(
+            plant,
+            controller,
+            reference,
+            cost,
+            model,
+            disturbance,
+            conditions,
+            simulate_kwargs,
+            float(t1),
+            tunable,
+            tuple(interval(controller, p) for p in tunable),
+            AUTODIFF_MODE if gradient == "autodiff" else gradient,
+            None if batch is None else int(batch),
+        )
+
+    @property
+    def tunable(self) -> tuple[str, ...]:
+        return self._problem.tunable
+
+    @property
+    def mode(self) -> str:
+        """The gradient mode that runs: "forward", "reverse" or "fd"."""
+        return self._problem.mode
+
+    @property
+    def conditions(self) -> Conditions:
+        """The conditions, calibrated."""
+        return self._problem.conditions
+
+    @property
+    def params(self) -> dict:
+        """The unbounded parameters at the controller given, as numpy-backed arrays (so
+        every iterate has the same types: no retrace)."""
+        p = self._problem
+        return {
+            path: jnp.asarray(np.asarray(to_unbounded(get_path(p.controller, path), b)))
+            for path, b in zip(p.tunable, p.intervals, strict=True)
+        }
+
+    def controller(self, params) -> eqx.Module:
+        """The controller at `params`."""
+        return self._problem.controller_at(params)
+
+    def evaluate(self, params, key: PRNGKeyArray | None = None):
+        """(cost, gradient (numpy, params' structure), ok): ok is False when a solve
+        failed or the cost or gradient is not finite."""
+        key = jax.random.key(0) if key is None else key
+        leaves = jax.tree.leaves(params)
+        flat = np.concatenate([np.ravel(np.asarray(leaf)) for leaf in leaves])
+        p = self._problem
+        if p.mode == "reverse":
+            c, g, ok = _reverse(p, params, key)
+        elif p.mode == "forward":
+            c, g, ok = _forward(p, params, key, flat, self.workers)
+        else:
+            c, g, ok = _finite_differences(p, params, key, flat, self.workers, self.fd_step)
+        c, g = float(c), np.asarray(g)
+        ok = bool(ok) and np.isfinite(c) and bool(np.all(np.isfinite(g)))
+        return c, _unflatten(params, g), ok
+
+    def value_and_grad(self, params, key: PRNGKeyArray | None = None):
+        """(J, ∂J/∂params); a `RuntimeError` if a solve failed or a value is not finite."""
+        c, g, ok = self.evaluate(params, key)
+        if not ok:
+            raise RuntimeError(_FAILED.format(what=f"cost {c} and its gradient"))
+        return c, g
+
+    def value(self, params, key: PRNGKeyArray | None = None) -> float:
+        """J; a `RuntimeError` if a solve failed or the cost is not finite."""
+        key = jax.random.key(0) if key is None else key
+        c, ok = _value(self._problem, params, key)
+        if not (bool(ok) and np.isfinite(float(c))):
+            raise RuntimeError(_FAILED.format(what=f"cost {float(c)}"))
+        return float(c)
+
+
+_FAILED = (
+    "Objective: a closed-loop solve failed or gave a non-finite value ({what}); "
+    "simulate the controller at these params with throw=True to see why"
+)

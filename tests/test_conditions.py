@@ -1,0 +1,280 @@
+"""gdsmc.Conditions (one rule for drawing Monte-Carlo conditions) on any plant, and the
+public tuning pieces (`gdsmc.Objective`, checkpoints) apart from `tune`.
+
+A user's own plant: two carts on nonlinear springs, fully actuated, with a `perturbed`
+method; the same plant drawn by a user `sampler`. Both sweep and robust-tune. Short
+horizon (1 s, 51 saved points) and one controller structure, so the module compiles a few
+small programs only.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import gdsmc
+
+T1 = 1.0
+TS = np.linspace(0.0, T1, 51)
+KW = dict(ts=TS)
+
+
+class Carts(eqx.Module):
+    """m q̈ + c q̇ + k q + k3 q³ = F per cart: a user plant outside gdsmc."""
+
+    m: jax.Array
+    k: jax.Array
+    c: jax.Array
+    k3: float = 50.0
+
+    def mass_matrix(self, q):
+        return jnp.diag(self.m)
+
+    def bias(self, q, qd):
+        return self.c * qd + self.k * q + self.k3 * q**3
+
+    def input_matrix(self, q):
+        return jnp.eye(q.shape[0], dtype=q.dtype)
+
+    def perturbed(self, key, rel):
+        km, kk, kc = jax.random.split(key, 3)
+
+        def scale(k, x):
+            return x * jax.random.uniform(k, x.shape, x.dtype, 1 - rel, 1 + rel)
+
+        return Carts(scale(km, self.m), scale(kk, self.k), scale(kc, self.c), self.k3)
+
+
+class NoPerturb(eqx.Module):
+    """The same carts without a `perturbed` method."""
+
+    carts: Carts
+
+    def mass_matrix(self, q):
+        return self.carts.mass_matrix(q)
+
+    def bias(self, q, qd):
+        return self.carts.bias(q, qd)
+
+    def input_matrix(self, q):
+        return self.carts.input_matrix(q)
+
+
+CARTS = Carts(jnp.array([1.0, 2.0]), jnp.array([20.0, 30.0]), jnp.array([1.0, 1.5]))
+REF = gdsmc.Step(jnp.zeros(2), jnp.array([0.1, -0.05]))
+CTRL = gdsmc.SlidingModeController(lam=4.0, K=jnp.array([2.0, 2.0]), phi=0.05)
+
+
+def sampler(key):
+    """Carts with masses in [0.5, 1.5] x nominal, springs and dampers nominal."""
+    f = jax.random.uniform(key, (2,), minval=0.5, maxval=1.5)
+    return Carts(CARTS.m * f, CARTS.k, CARTS.c)
+
+
+# --- the rule, without solves -------------------------------------------------------------
+
+
+def test_draw_is_fold_in_of_the_key_and_keeps_the_nominal_model():
+    key = jax.random.key(3)
+    cond = gdsmc.Conditions(uncertainty=0.2)
+    plant, model, dist = cond.draw(CARTS, key, 5)
+    # the perturbation comes from fold_in(key, 5) alone
+    again = cond.draw(CARTS, jax.random.fold_in(key, 5), 0)[0]
+    expected = CARTS.perturbed(jax.random.split(jax.random.fold_in(key, 5))[0], 0.2)
+    np.testing.assert_array_equal(plant.m, expected.m)
+    assert not np.array_equal(again.m, plant.m)  # a different sample
+    ratio = np.asarray(plant.m / CARTS.m)
+    assert np.all((ratio >= 0.8) & (ratio <= 1.2)) and not np.allclose(ratio, 1)
+    # perturbed: the controller's model is the nominal plant; no noise, no disturbance
+    assert model is CARTS and dist is None
+    # an explicit model wins; no perturbation: the certain case (None)
+    assert cond.draw(CARTS, key, 0, model="given")[1] == "given"
+    assert gdsmc.Conditions().draw(CARTS, key, 0) == (CARTS, None, None)
+    # a sampler replaces the built-in perturbation, and the model is the nominal plant
+    p, m, _ = gdsmc.Conditions(sampler=sampler).draw(CARTS, key, 1)
+    np.testing.assert_array_equal(p.k, CARTS.k)
+    assert not np.array_equal(p.m, CARTS.m) and m is CARTS
+
+
+def test_noise_needs_calibration_then_differs_per_sample():
+    cond = gdsmc.Conditions(noise_level=0.4)
+    with pytest.raises(ValueError, match="not calibrated"):
+        cond.draw(CARTS, jax.random.key(0), 0)
+    cal = gdsmc.Conditions(noise_level=0.4, noise_std=jnp.array([0.3, 0.2]))
+    d0 = cal.draw(CARTS, jax.random.key(0), 0)[2]
+    d1 = cal.draw(CARTS, jax.random.key(0), 1)[2]
+    np.testing.assert_array_equal(d0.std, [0.3, 0.2])
+    assert not np.array_equal(d0(0.0123), d1(0.0123))
+    with pytest.raises(ValueError, match="not both"):
+        cal.draw(CARTS, jax.random.key(0), 0, disturbance=d0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(uncertainty=1.0), r"Conditions.uncertainty must be in \[0, 1\), got 1.0"),
+        (dict(uncertainty=-0.1), r"Conditions.uncertainty must be in \[0, 1\), got -0.1"),
+        (dict(noise_level=-0.5), "Conditions.noise_level must be None or >= 0, got -0.5"),
+        (dict(noise_level=float("nan")), "Conditions.noise_level must be None or >= 0, got nan"),
+        (dict(noise_sample_time=0.0), "Conditions.noise_sample_time must be > 0, got 0.0"),
+        (dict(sampler=3), "Conditions.sampler must be a callable key -> plant, got 3"),
+    ],
+)
+def test_conditions_bad_input(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        gdsmc.Conditions(**kwargs)
+
+
+def test_plant_without_perturbed_or_wrong_sampler_is_refused_before_compiling():
+    plain = NoPerturb(CARTS)
+    with pytest.raises(ValueError, match="NoPerturb has no perturbed"):
+        gdsmc.sweep(plain, CTRL, REF, T1, n=2, key=jax.random.key(0), uncertainty=0.1)
+    with pytest.raises(ValueError, match="NoPerturb has no perturbed"):
+        gdsmc.tune(plain, CTRL, REF, T1, steps=1, uncertainty=0.1, batch=2)
+
+    def three_carts(key):
+        return Carts(jnp.ones(3), jnp.ones(3), jnp.ones(3))
+
+    wrong = gdsmc.Conditions(sampler=three_carts)
+    with pytest.raises(ValueError, match=r"\(3, 3\) mass matrix, the nominal plant has \(2, 2\)"):
+        gdsmc.sweep(CARTS, CTRL, REF, T1, n=2, key=jax.random.key(0), conditions=wrong)
+    with pytest.raises(ValueError, match="state dimension differs"):
+        gdsmc.Objective(CARTS, CTRL, REF, T1, conditions=wrong, batch=2)
+    with pytest.raises(ValueError, match="not both"):
+        gdsmc.sweep(
+            CARTS, CTRL, REF, T1, n=2, key=jax.random.key(0), conditions=wrong, uncertainty=0.1
+        )
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(tunable=("lam", "Kp")), "tunable field 'Kp' is not an array field"),
+        (dict(tunable=("lam.x",)), "tunable field 'lam.x' is not an array field"),
+        (dict(gradient="adjoint"), "gradient must be one of .*, got 'adjoint'"),
+        (dict(batch=0), "batch must be >= 1, got 0"),
+        (dict(fd_step=-1e-5), "fd_step must be > 0"),
+        (dict(conditions="noisy"), "conditions must be a gdsmc.Conditions"),
+    ],
+)
+def test_objective_bad_input(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        gdsmc.Objective(CARTS, CTRL, REF, T1, **kwargs)
+
+
+def test_objective_refuses_a_non_positive_gain():
+    zero_k = gdsmc.SlidingModeController(lam=4.0, K=jnp.array([2.0, 0.0]), phi=0.05)
+    with pytest.raises(ValueError, match=r"'K' must be > 0 to tune in log space, got \[2.0, 0.0\]"):
+        gdsmc.Objective(CARTS, zero_k, REF, T1)
+
+
+# --- sweeps and robust tuning on the user's plant -------------------------------------------
+
+
+@pytest.fixture(scope="module", params=["perturbed", "sampler"])
+def plant_sweep(request):
+    if request.param == "perturbed":
+        cond = gdsmc.Conditions(uncertainty=0.3)
+    else:
+        cond = gdsmc.Conditions(sampler=sampler)
+    key = jax.random.key(11)
+    res = gdsmc.sweep(CARTS, CTRL, REF, T1, n=4, key=key, conditions=cond, workers=1, **KW)
+    return request.param, cond, key, res
+
+
+def test_user_plant_sweeps(plant_sweep):
+    """Every sample solves; samples differ; sample 2 is the closed loop on the drawn
+    plant with the nominal model, run by hand."""
+    name, cond, key, res = plant_sweep
+    assert np.all(res.ok), name
+    rms = res.metrics["rms_error"]
+    assert np.all(np.isfinite(rms)) and np.ptp(rms) > 1e-6 * np.max(rms)
+    plant = cond.draw(CARTS, key, 2)[0]
+    traj = gdsmc.simulate(plant, CTRL, REF, T1, model=CARTS, **KW)
+    by_hand = gdsmc.TrackingCost()(traj, REF)
+    np.testing.assert_allclose(res.metrics["cost"][2], float(by_hand), rtol=1e-9)
+
+
+def test_user_plant_robust_tunes(plant_sweep):
+    """Two steps of robust tuning on the drawn plants: the iterate moves and the
+    resampled cost at the start is the sweep's mean over the same samples."""
+    name, cond, key, _ = plant_sweep
+    r = gdsmc.tune(
+        CARTS, CTRL, REF, T1, steps=2, conditions=cond, batch=3, key=key,
+        progress=False, workers=1, **KW,
+    )  # fmt: skip
+    assert r.message == "completed 2 iterations", r.message
+    assert np.all(np.isfinite(r.history["cost"]))
+    assert not np.array_equal(r.history["K"][-1], r.history["K"][0])
+    res = gdsmc.sweep(
+        CARTS, CTRL, REF, T1, n=3, key=jax.random.fold_in(key, 0), conditions=cond,
+        workers=1, **KW,
+    )  # fmt: skip
+    np.testing.assert_allclose(r.history["cost"][0], res.metrics["cost"].mean(), rtol=1e-6)
+
+
+# --- the objective in a user's own loop -------------------------------------------------------
+
+
+def test_objective_in_an_optax_loop_matches_finite_differences():
+    """The README's ten-line loop: `Objective.value_and_grad` inside optax.adam lowers the
+    cost; the gradient agrees with central differences of `Objective.value`; and
+    `controller(params)` puts the gains where the params say (log space)."""
+    obj = gdsmc.Objective(CARTS, CTRL, REF, T1, gradient="reverse", **KW)
+    params = obj.params
+    np.testing.assert_allclose(np.exp(params["K"]), [2.0, 2.0])
+    c0, g = obj.value_and_grad(params)
+    d = {"lam": np.array([0.3, -0.2]), "K": np.array([0.5, 0.1])}
+    h = 1e-4
+    plus = obj.value({p: params[p] + h * d[p] for p in params})
+    minus = obj.value({p: params[p] - h * d[p] for p in params})
+    directional = sum(float(np.vdot(g[p], d[p])) for p in params)
+    assert abs(directional - (plus - minus) / (2 * h)) < 1e-5 * abs(directional)
+
+    opt = optax.adam(0.1)
+    state = opt.init(params)
+    with jax.numpy_dtype_promotion("standard"):  # optax's adam mixes int32 and float
+        for k in range(8):
+            c, g = obj.value_and_grad(params, jax.random.key(k))
+            updates, state = opt.update(g, state, params)
+            params = optax.apply_updates(params, updates)
+    assert obj.value(params) < 0.8 * c0
+    np.testing.assert_allclose(obj.controller(params).K, np.exp(params["K"]), rtol=1e-15)
+
+
+def test_bounded_parameters_are_tuned_through_a_logit():
+    """A module that declares `intervals` has that parameter tuned inside the interval:
+    the unbounded value is the logit, and any value maps back inside."""
+
+    class Bounded(gdsmc.SlidingModeController):
+        intervals = {"phi": (0.01, 0.1)}
+
+    ctrl = Bounded(lam=4.0, K=jnp.array([2.0, 2.0]), phi=0.05)
+    obj = gdsmc.Objective(CARTS, ctrl, REF, T1, tunable=("phi",))
+    x = obj.params["phi"]
+    np.testing.assert_allclose(x, np.log((0.05 - 0.01) / (0.1 - 0.05)) * np.ones(2), rtol=1e-12)
+    for v in (-50.0, 0.0, 50.0):
+        phi = np.asarray(obj.controller({"phi": jnp.full(2, v)}).phi)
+        assert np.all((phi >= 0.01) & (phi <= 0.1))
+    with pytest.raises(ValueError, match=r"inside \(0.01, 0.1\), got \[0.5\]"):
+        gdsmc.Objective(
+            CARTS, Bounded(lam=4.0, K=2.0, phi=jnp.array([0.5])), REF, T1, tunable=("phi",)
+        )
+
+
+def test_corrupt_and_foreign_checkpoints_are_refused(tmp_path):
+    path = tmp_path / "run.ckpt"
+    run = dict(steps=1, progress=False, workers=1, checkpoint=path, **KW)
+    gdsmc.tune(CARTS, CTRL, REF, T1, gradient="reverse", **run)
+    header = gdsmc.checkpoint.read_header(path)
+    assert header["iteration"] == 1 and header["tunable"] == ["lam", "K"]
+    with pytest.raises(ValueError, match=r"run.ckpt is for another problem: it tunes"):
+        gdsmc.tune(CARTS, CTRL, REF, T1, tunable=("K",), resume=True, gradient="reverse", **run)
+    path.write_bytes(path.read_bytes()[:-20])  # truncated
+    with pytest.raises(ValueError, match=r"run.ckpt is not a readable gdsmc tune checkpoint"):
+        gdsmc.tune(CARTS, CTRL, REF, T1, resume=True, gradient="reverse", **run)
+    path.write_bytes(b"\x80\x04pickle")
+    with pytest.raises(ValueError, match=r"does not start with the gdsmc tune checkpoint"):
+        gdsmc.tune(CARTS, CTRL, REF, T1, resume=True, gradient="reverse", **run)
