@@ -52,7 +52,7 @@ def problem():
 
     import gdsmc
 
-    cfg = soft_robot.RobotConfig(shear=True)
+    cfg = soft_robot.RobotConfig(stretch=True, shear=True)
     plant = soft_robot.build_robot(cfg)
     ctrl = soft_robot.trial_and_error_smc(plant, soft_robot.ControllerConfig(rate=100.0))
     ref = gdsmc.Step(jnp.zeros(plant.num_coordinates), plant.bent([6.0, -4.0]))

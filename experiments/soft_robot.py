@@ -27,7 +27,7 @@ import time
 
 import common
 import numpy as np
-from common import OutputConfig, check, finite_positive
+from common import OutputConfig, TuningConfig, check, finite_positive
 
 CONTROLLERS = ("smc", "gdsmc")
 LABELS = {"smc": "trial-and-error SMC", "gdsmc": "GD-SMC"}
@@ -37,6 +37,14 @@ STRAINS = ("κ", "σx - 1", "σy")
 @dataclasses.dataclass(frozen=True)
 class RobotConfig:
     """The rod: identical silicone-like segments (SoRoMoX `LinkSpec.circular`).
+
+    By default bending only (SoRoMoX's `strain_selector`: the piecewise-constant-curvature
+    model, inextensible and shear-rigid, as is usual for slender soft arms). The stretch and
+    shear strains are far stiffer than bending relative to their inertia (K/M ≈ 2e5/s² and
+    ~7e5/s² against 3e3/s² for bending): with them, ±20% stiffness makes the nominal-model
+    SMC's error feedback lose to the elastic model error on the samples whose links are
+    softer (measured: 5 of 8 diverge at the default gains), unless the gains are raised
+    until the loop needs a ~10x finer RK4 step or the adaptive Rodas5P.
 
     Values for a cast silicone elastomer (Dragon Skin 30-like): density 1070 kg/m³, Young's
     modulus 0.6 MPa, Poisson's ratio 0.45 (SoRoMoX needs < 0.5 for its shear modulus);
@@ -60,14 +68,16 @@ class RobotConfig:
     """[m/s²], along -y (the rod stands along +y)"""
     gauss_points: int = 5
     """SoRoMoX's quadrature points per segment"""
+    stretch: bool = False
+    """keep the axial stretch σx (default off: an inextensible rod)"""
     shear: bool = False
-    """keep the transverse shear strain σy (default: a shear-rigid rod, bending and stretch
-    only, as is usual for slender soft arms; with shear the loop is stiff: the shear
-    mode's damping over its effective inertia is ~1e4/s, and fixed-step RK4 needs
-    solver.dt ≤ 1e-4 or the adaptive Rodas5P)"""
+    """keep the transverse shear σy (default off: a shear-rigid rod)"""
+
+    def selector(self) -> tuple[bool, ...]:
+        return (True, self.stretch, self.shear) * self.segments
 
     def strains(self) -> tuple[str, ...]:
-        return STRAINS if self.shear else STRAINS[:2]
+        return tuple(name for name, on in zip(STRAINS, self.selector()[:3], strict=True) if on)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,31 +94,23 @@ class ReferenceConfig:
 class ControllerConfig:
     """The trial-and-error SMC, the starting point of gradient descent.
 
-    Picked by hand: the strains' inertias differ by three orders of magnitude (bending
-    ~1e-7, stretch ~1e-4 in SoRoMoX's units), so one K for all would be far too soft on
-    some and unstable on others. Instead K_i = rate · φ · M_ii(0), the coordinate's own
-    inertia at the straight rod: inside the boundary layer Ṡ ≈ -rate M⁻¹ diag(M) S, whose
-    rates are of the order of `rate` on every strain (between 0.5 and a few tens × rate:
-    the couplings of M). λ = 10/s gives a 0.1 s error time constant on the surface, and
+    Picked by hand: the coordinates' inertias differ widely (the base segment's bending
+    carries the whole rod: 3.8e-6 against 1.7e-7 for the tip's, in SoRoMoX's units;
+    stretch and shear ~1e-4), so one K for all would be too soft on some and unstable on
+    others. Instead K_i = rate · φ · M_ii(0), the coordinate's own inertia at the straight
+    rod: inside the boundary layer Ṡ ≈ -rate M⁻¹ diag(M) S, whose rates are of the order
+    of `rate` (0.53 and 7.8 × rate on the default rod: the couplings of M). rate = 200/s
+    keeps λ · 0.53 · rate ≈ 1000/s² above what ±20% stiffness takes away (0.2 × K/M ≈
+    560/s² for bending); λ = 10/s gives a 0.1 s error time constant on the surface, and
     φ = 30, about the initial |S| = λ |Δκ|, keeps the law off saturation.
     """
 
     lam: float = 10.0
     """sliding surface slope λ [1/s]"""
-    rate: float = 50.0
+    rate: float = 200.0
     """the boundary layer's closing rate K/(φ M_ii) [1/s], every coordinate alike"""
     phi: float = 30.0
     """boundary layer width φ"""
-
-
-@dataclasses.dataclass(frozen=True)
-class TuningConfig:
-    """Gradient descent on λ and K (gdsmc.tune)."""
-
-    steps: int = 30
-    """iterations"""
-    learning_rate: float = 0.5
-    """plain gradient descent on J/J0 in log-gains (gdsmc.tune's default optimizer)"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,16 +132,16 @@ class SweepConfig:
 class SolverConfig:
     """The ODE solver of every run.
 
-    Default: fixed-step RK4 at 1 kHz with the control held over each step (a digital
-    controller). With the mass-scaled gains above the loop is not stiff (its fastest
-    modes, ~150/s and the axial vibration at ~270 rad/s, are well inside RK4's stability
-    at 1 ms), and the adaptive `Rodas5P` would spend most of the first call compiling the
-    Jacobian of SoRoMoX's dynamics (benchmarks/README.md).
+    Default: fixed-step RK4 at 2 kHz with the control held over each step (a digital
+    controller). With the mass-scaled gains above the bending-only loop is not stiff (its
+    fastest mode, rate × 7.8 ≈ 1600/s, is inside RK4's stability at 0.5 ms), and the
+    adaptive `Rodas5P` would spend most of the first call compiling the Jacobian of
+    SoRoMoX's dynamics (benchmarks/README.md). With stretch or shear on, use Rodas5P.
     """
 
     name: str = "rk4"
     """rk4 (gdsmc.FixedStep), Rodas5P or Tsit5 (adaptive, at rtol/atol)"""
-    dt: float = 1e-3
+    dt: float = 5e-4
     """rk4 step [s]; must divide the noise sample time"""
     rtol: float = 1e-6
     atol: float = 1e-8
@@ -161,7 +163,7 @@ class Config:
     robot: RobotConfig = RobotConfig()
     reference: ReferenceConfig = ReferenceConfig()
     controller: ControllerConfig = ControllerConfig()
-    tuning: TuningConfig = TuningConfig()
+    tuning: TuningConfig = TuningConfig(steps=20)
     sweep: SweepConfig = SweepConfig()
     solver: SolverConfig = SolverConfig()
     output: OutputConfig = OutputConfig()
@@ -170,7 +172,7 @@ class Config:
     snapshots: int = 6
     """instants of the backbone figure"""
     quick: bool = False
-    """the same protocol, smaller: 1 s horizon, 4 tuning steps, 16 samples per cell"""
+    """the same protocol, smaller: 1 s horizon, 3 tuning steps, 8 samples per cell"""
 
 
 def resolve(cfg: Config) -> Config:
@@ -179,8 +181,8 @@ def resolve(cfg: Config) -> Config:
         cfg = dataclasses.replace(
             cfg,
             reference=dataclasses.replace(cfg.reference, t1=min(cfg.reference.t1, 1.0)),
-            tuning=dataclasses.replace(cfg.tuning, steps=min(cfg.tuning.steps, 4)),
-            sweep=dataclasses.replace(cfg.sweep, n=min(cfg.sweep.n, 16), chunk=8),
+            tuning=dataclasses.replace(cfg.tuning, steps=min(cfg.tuning.steps, 3)),
+            sweep=dataclasses.replace(cfg.sweep, n=min(cfg.sweep.n, 8), chunk=8),
         )
     r = cfg.robot
     check(r.segments >= 1, "robot.segments", r.segments, "must be >= 1")
@@ -235,7 +237,7 @@ def build_robot(r: RobotConfig):
         poisson_ratio=r.poisson_ratio,
         material_damping_coefficient=r.damping,
     )
-    selector = None if r.shear else jnp.array([True, True, False] * r.segments)
+    selector = jnp.array(r.selector())
     robot = soromox.PlanarPCS.from_links(
         [link] * r.segments,
         gravity=jnp.array([0.0, -r.gravity]),
@@ -281,15 +283,15 @@ def main(argv: list[str] | None = None) -> dict:
 
     t = time.perf_counter()
     print(f"tuning GD-SMC on the certain robot ({cfg.tuning.steps} steps) ...")
-    import optax
-
     tuned = gdsmc.tune(
         plant,
         smc,
         ref,
         t1,
-        optimizer=optax.sgd(cfg.tuning.learning_rate),
+        optimizer=cfg.tuning.build(),
         steps=cfg.tuning.steps,
+        gradient=cfg.tuning.gradient,
+        progress=False,
         **sim,
     )
     ctrls = {"smc": smc, "gdsmc": tuned.best}
@@ -372,8 +374,8 @@ def table(cfg, metrics, gains, sweeps, tuned) -> str:
         f"Bending step from the straight rod to κ = ({kappa}) 1/m per segment at t = 0, "
         f"{ref.t1:g} s; segments {r.length:g} m × r {r.radius:g} m, ρ {r.density:g} kg/m³, "
         f"E {r.young_modulus:g} Pa, ν {r.poisson_ratio:g}, damping {r.damping:g} Pa s; "
-        f"solver {cfg.solver.name}. GD-SMC: {len(tuned.history)} tuning steps, "
-        f"cost {tuned.history[0]:.4g} -> {min(tuned.history):.4g}.",
+        f"solver {cfg.solver.name}. GD-SMC: {len(tuned.history['cost']) - 1} tuning steps "
+        f"({cfg.tuning.optimizer}), cost {tuned.initial_cost:.4g} -> {tuned.best_cost:.4g}.",
         "",
         "| controller | λ (mean) | K bending, segment 1 | cost | RMS error | overshoot % "
         "| final tip error [mm] |",
@@ -422,7 +424,7 @@ def figures(cfg, plant, ref, runs, arrays, path):
     segs = cfg.robot.segments
 
     # the backbone at several instants, both controllers side by side
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4.8), sharey=True, constrained_layout=True)
+    fig, axes = plt.subplots(1, 2, figsize=(7, 5), sharey=True, constrained_layout=True)
     instants = np.linspace(0.0, t1, cfg.snapshots)
     for ax, name in zip(axes, CONTROLLERS, strict=True):
         traj = runs[name]

@@ -62,6 +62,12 @@ def one():
     return SoRoMoX(robot(1))
 
 
+@pytest.fixture(scope="module")
+def pcc():
+    """Two segments, bending only (the piecewise-constant-curvature model)."""
+    return SoRoMoX(robot(2, selector=jnp.array([True, False, False] * 2)))
+
+
 def random_states(key, n, count):
     kq, kv, ku = jax.random.split(key, 3)
     scale = jnp.tile(jnp.array([8.0, 0.05, 0.05]), n // 3)  # κ (1/m), stretch, shear
@@ -102,16 +108,15 @@ def test_rejects_robots_it_cannot_control(one):
         SoRoMoX(robot(1, actuators=thread))
 
 
-def test_configuration_from_backbone_shape(two):
+def test_configuration_from_backbone_shape(two, pcc):
     q = two.bent([5.0, -3.0])
     np.testing.assert_array_equal(np.asarray(q), [5.0, 0.0, 0.0, -3.0, 0.0, 0.0])
     np.testing.assert_allclose(two.robot.strain(q), [5.0, 1.0, 0.0, -3.0, 1.0, 0.0])
     with pytest.raises(ValueError, match="one entry per segment"):
         two.bent([1.0, 2.0, 3.0])
-    bending_only = SoRoMoX(robot(1, selector=jnp.array([True, False, False])))
-    np.testing.assert_allclose(bending_only.bent([4.0]), [4.0])
+    np.testing.assert_allclose(pcc.bent([4.0, 2.0]), [4.0, 2.0])
     with pytest.raises(ValueError, match="strain_selector"):
-        bending_only.configuration([[4.0, 1.1, 0.0]])  # a stretch it cannot take
+        pcc.configuration([[4.0, 1.1, 0.0], [2.0, 1.0, 0.0]])  # a stretch it cannot take
 
 
 def arc_tip(kappa, length, theta0=np.pi / 2):
@@ -171,54 +176,56 @@ def test_perturbed_scales_each_link(two, one):
         one.perturbed(jax.random.key(0), 1.5)
 
 
-# --- the closed loop on one segment --------------------------------------------------------
+# --- the closed loop: two segments, bending only --------------------------------------
 # Fixed-step RK4 at 2 kHz (sample-and-hold control), not the default Rodas5P: its Jacobian
 # of SoRoMoX's dynamics is most of a solve's compile time (benchmarks/README.md), and
-# these tests compile a primal, a reverse-mode and a forward-mode solve. The loop's fastest
-# modes (the shear damping, D/M ≈ 1800/s, and the boundary layer, up to ~13 RATE) are
-# inside RK4's stability at this step.
+# these tests compile a primal, a reverse-mode and a forward-mode solve and a sweep. The
+# loop's fastest mode (the boundary layer, 7.8 RATE) is inside RK4's stability at this
+# step. Bending only: with stretch and shear (~100x stiffer than bending for their
+# inertia) ±20% softer links beat these gains (experiments/soft_robot.py).
 
 T1, DT = 1.0, 5e-4
-TARGET = 5.0  # 1/m: a quarter of a radian over the 10 cm segment
-LAM, RATE = 20.0, 100.0
+TARGET = jnp.array([5.0, -3.0])  # κ per segment, 1/m (0.5 and -0.3 rad over 10 cm)
+LAM, RATE = 20.0, 200.0
 
 
 def controller(plant, theta):
     """λ = theta[0], and K per coordinate = theta[1] × RATE × φ × M_ii(0), so that the
-    boundary layer's rates, the eigenvalues of RATE M⁻¹ diag(M) (0.5 to 25 × RATE here),
-    are of the order of RATE on bending, stretch and shear alike (their inertias differ by
-    three orders of magnitude); φ = 100, the initial |S| = λ κ, keeps the law off
-    saturation."""
+    boundary layer's rates, the eigenvalues of RATE M⁻¹ diag(M) (0.53 and 7.8 × RATE
+    here), are of the order of RATE on both segments although their inertias differ 20x;
+    φ = 100, the initial |S| = λ |κ|, keeps the law off saturation."""
     phi = 100.0
     M0 = jnp.diag(plant.mass_matrix(jnp.zeros(plant.num_coordinates)))
     return gdsmc.SlidingModeController(lam=theta[0], K=theta[1] * RATE * phi * M0, phi=phi)
 
 
 @pytest.fixture(scope="module")
-def loop(one):
-    """A step from the straight rod to a bend of κ = TARGET; `run(θ, adjoint)` the run and
-    its tracking cost for θ = (λ, a factor on K), and `primal` it jitted (one compile
-    for the tracking test and the finite differences)."""
-    ref = gdsmc.Step(jnp.zeros(3), one.bent([TARGET]))
+def loop(pcc):
+    """A step from the straight rod to the bend TARGET; `run(θ, adjoint)` the run and its
+    tracking cost for θ = (λ, a factor on K), and `primal` it jitted (one compile for the
+    tracking test and the finite differences)."""
+    ref = gdsmc.Step(jnp.zeros(2), pcc.bent(TARGET))
     cost = gdsmc.TrackingCost()
 
     def run(theta, adjoint=None):
         traj = gdsmc.simulate(
-            one, controller(one, theta), ref, T1, solver=gdsmc.FixedStep(DT), adjoint=adjoint
+            pcc, controller(pcc, theta), ref, T1, solver=gdsmc.FixedStep(DT), adjoint=adjoint
         )
         return traj, cost(traj, ref)
 
-    return one, run, jax.jit(run)
+    return pcc, run, jax.jit(run)
 
 
 def test_closed_loop_reaches_bending_target(loop):
     plant, _, primal = loop
     traj, _ = primal(jnp.array([LAM, 1.0]))
     assert bool(traj.ok)
-    np.testing.assert_allclose(traj.q[-1], [TARGET, 0.0, 0.0], atol=1e-4 * TARGET)
+    np.testing.assert_allclose(traj.q[-1], TARGET, atol=1e-4 * 5)
+    first = arc_tip(5.0, L)
+    rel = arc_tip(-3.0, L, theta0=first[0])
     tip = np.asarray(plant.tip_poses(traj)[-1])
-    np.testing.assert_allclose(tip, arc_tip(TARGET, L), atol=1e-5)
-    assert np.max(np.abs(traj.e[:, 0])) == pytest.approx(TARGET)  # it started straight
+    np.testing.assert_allclose(tip, [rel[0], first[1] + rel[1], first[2] + rel[2]], atol=1e-5)
+    np.testing.assert_allclose(np.max(np.abs(traj.e), axis=0), np.abs(TARGET))  # from straight
 
 
 def test_gradients_match_finite_differences(loop):
@@ -237,6 +244,31 @@ def test_gradients_match_finite_differences(loop):
     assert np.all(np.abs(fd) > 1e-3 * float(primal(theta)[1])), fd  # the gains matter
     np.testing.assert_allclose(reverse, fd, rtol=1e-5)
     np.testing.assert_allclose(forward, fd, rtol=1e-5)
+
+
+def test_sweep_over_perturbed_materials(loop):
+    """gdsmc.sweep on SoRoMoX robots with each link's density, stiffness and damping
+    perturbed by ±20% (`perturbed`, through gdsmc.Conditions; the controller keeps the
+    nominal model): every sample solves, and the samples differ."""
+    plant, _, _ = loop
+    ctrl = controller(plant, jnp.array([LAM, 1.0]))
+    ref = gdsmc.Step(jnp.zeros(2), plant.bent(TARGET))
+    res = gdsmc.sweep(
+        plant,
+        ctrl,
+        ref,
+        T1,
+        n=4,
+        key=jax.random.key(7),
+        uncertainty=0.2,
+        chunk=4,
+        solver=gdsmc.FixedStep(DT),
+        progress=False,
+    )
+    assert res.ok.all(), res.metrics
+    cost = np.asarray(res.metrics["cost"])
+    assert np.all(np.isfinite(cost)) and np.unique(cost).size == 4
+    assert np.all(np.asarray(res.metrics["rms_error"]) < 5.0)
 
 
 def test_import_without_soromox_says_how_to_install():
