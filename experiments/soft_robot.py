@@ -28,6 +28,7 @@ import time
 import common
 import numpy as np
 from common import OutputConfig, TuningConfig, check, finite_positive
+from robustness_sweep import SweepConfig
 
 CONTROLLERS = ("smc", "gdsmc")
 LABELS = {"smc": "trial-and-error SMC", "gdsmc": "GD-SMC"}
@@ -114,21 +115,6 @@ class ControllerConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class SweepConfig:
-    """The Monte-Carlo robustness sweep."""
-
-    n: int = 200
-    """perturbed robots per controller and noise level"""
-    uncertainty: float = 0.2
-    """relative half-width of each link's density, stiffness and damping factors"""
-    levels: tuple[float, ...] = (0.0, 0.4)
-    """relative input-noise levels (gdsmc.relative_noise; 0: none)"""
-    seed: int = 0
-    chunk: int = 32
-    """samples per compiled batch"""
-
-
-@dataclasses.dataclass(frozen=True)
 class SolverConfig:
     """The ODE solver of every run.
 
@@ -164,7 +150,9 @@ class Config:
     reference: ReferenceConfig = ReferenceConfig()
     controller: ControllerConfig = ControllerConfig()
     tuning: TuningConfig = TuningConfig(steps=20)
-    sweep: SweepConfig = SweepConfig()
+    sweep: SweepConfig = SweepConfig(n=200, levels=(0.0, 0.4), chunk=32)
+    """the Monte-Carlo sweep: each link's density, stiffness and damping perturbed by
+    ±uncertainty (`SoRoMoX.perturbed`)"""
     solver: SolverConfig = SolverConfig()
     output: OutputConfig = OutputConfig()
     noise_sample_time: float = 0.005
