@@ -44,7 +44,7 @@ class RobotConfig:
     shear strains are far stiffer than bending relative to their inertia (K/M ≈ 2e5/s² and
     ~7e5/s² against 3e3/s² for bending): with them, ±20% stiffness makes the nominal-model
     SMC's error feedback lose to the elastic model error on the samples whose links are
-    softer (measured: 5 of 8 diverge at the default gains), unless the gains are raised
+    softer (measured: 5 of 8 diverged with stretch kept at rate 50/s), unless the gains are raised
     until the loop needs a ~10x finer RK4 step or the adaptive Rodas5P.
 
     Values for a cast silicone elastomer (Dragon Skin 30-like): density 1070 kg/m³, Young's
