@@ -47,33 +47,18 @@ def save(path, header: dict, arrays) -> None:
         raise
 
 
-def read_header(path) -> dict:
-    """The JSON header of the checkpoint at `path` (a `ValueError` naming the file if it is
-    not a gdsmc tune checkpoint)."""
+def _read(path, like_arrays=None):
+    """(header, arrays or None): the arrays only when `like_arrays` is given."""
     path = os.fspath(path)
     try:
         with open(path, "rb") as f:
             if f.readline() != MAGIC:
                 raise ValueError("it does not start with the gdsmc tune checkpoint header")
             header = json.loads(f.readline())
-        if not isinstance(header, dict):
-            raise ValueError("its header is not a JSON object")
-    except (OSError, ValueError, UnicodeDecodeError) as err:
-        raise ValueError(
-            f"tune: checkpoint {path} is not a readable gdsmc tune checkpoint ({err})"
-        ) from err
-    return header
-
-
-def load(path, like_arrays) -> tuple[dict, object]:
-    """(header, arrays) from `path`, the arrays read into the structure of `like_arrays`;
-    a `ValueError` naming the file if it is not a gdsmc tune checkpoint or is corrupt."""
-    path = os.fspath(path)
-    try:
-        with open(path, "rb") as f:
-            if f.readline() != MAGIC:
-                raise ValueError("it does not start with the gdsmc tune checkpoint header")
-            header = json.loads(f.readline())
+            if not isinstance(header, dict):
+                raise ValueError("its header is not a JSON object")
+            if like_arrays is None:
+                return header, None
             arrays = eqx.tree_deserialise_leaves(f, like_arrays)
             if f.read(1):
                 raise ValueError("it has trailing data")
@@ -82,3 +67,15 @@ def load(path, like_arrays) -> tuple[dict, object]:
             f"tune: checkpoint {path} is not a readable gdsmc tune checkpoint ({err})"
         ) from err
     return header, arrays
+
+
+def read_header(path) -> dict:
+    """The JSON header of the checkpoint at `path` (a `ValueError` naming the file if it is
+    not a gdsmc tune checkpoint)."""
+    return _read(path)[0]
+
+
+def load(path, like_arrays) -> tuple[dict, object]:
+    """(header, arrays) from `path`, the arrays read into the structure of `like_arrays`;
+    a `ValueError` naming the file if it is not a gdsmc tune checkpoint or is corrupt."""
+    return _read(path, like_arrays)
