@@ -283,8 +283,9 @@ class Objective:
     **Attributes and methods:** `params` (dict path -> unbounded array, at the given
     controller), `controller(params)`, `value(params, key)`, `value_and_grad(params, key)`
     (exact for the autodiff modes; raise `RuntimeError` if a solve fails or a value is
-    non-finite), and `evaluate(params, key) -> (cost, grad, ok)` that reports instead of
-    raising. Gradients are with respect to the unbounded params.
+    non-finite), and `evaluate(params, key) -> (cost, grad, ok)` and
+    `evaluate_value(params, key) -> (cost, ok)` that report instead of raising.
+    Gradients are with respect to the unbounded params.
     """
 
     def __init__(
@@ -395,13 +396,18 @@ class Objective:
             raise RuntimeError(_FAILED.format(what=f"cost {c} and its gradient"))
         return c, g
 
-    def value(self, params, key: PRNGKeyArray | None = None) -> float:
-        """J; a `RuntimeError` if a solve failed or the cost is not finite."""
+    def evaluate_value(self, params, key: PRNGKeyArray | None = None) -> tuple[float, bool]:
+        """(cost, ok) without the gradient: one forward solve per condition."""
         key = jax.random.key(0) if key is None else key
         c, ok = _value(self._problem, params, key)
-        if not (bool(ok) and np.isfinite(float(c))):
-            raise RuntimeError(_FAILED.format(what=f"cost {float(c)}"))
-        return float(c)
+        return float(c), bool(ok) and bool(np.isfinite(float(c)))
+
+    def value(self, params, key: PRNGKeyArray | None = None) -> float:
+        """J; a `RuntimeError` if a solve failed or the cost is not finite."""
+        c, ok = self.evaluate_value(params, key)
+        if not ok:
+            raise RuntimeError(_FAILED.format(what=f"cost {c}"))
+        return c
 
 
 _FAILED = (

@@ -120,7 +120,9 @@ def tune(
       certain arm (`model=None`), no disturbance, `tunable=("lam", "K")`.
     - `optimizer`: None (default) for `gdsmc.ArmijoDescent()`: plain gradient descent with
       a backtracking (Armijo) line search, whose step grows after each accepted step; or
-      any optax optimizer, whose update is halved after a rejected trial.
+      any optax optimizer, whose update is halved after a rejected trial. With resampled
+      conditions the line search compares costs on iteration k's batch (forward solves
+      only) and takes the accepted step's gradient on batch k + 1.
     - `steps`: iterations (accepted steps).
     - `bounds`: optional `{path: (low, high)}` box bounds on the parameters' values.
     - Robust tuning: `conditions` (a `gdsmc.Conditions`), or its shorthands `uncertainty`,
@@ -161,9 +163,14 @@ def tune(
     message = f"completed {steps} iterations"
     bar = _progress(range(state.iteration, steps), progress)
     for it in bar:
-        trial_key = key_at(it + 1) if (same_batch or not rule.compares_costs) else key_at(it)
-        step = _step(obj, rule, state, trial_key, log_bounds, max_retries)
-        if step is not None and not same_batch and rule.compares_costs:
+        # A step rule that compares costs needs the trial on the iteration's own batch: with
+        # resampled conditions the trials are costs alone (forward solves) on batch k, and
+        # the accepted step's gradient is taken on batch k + 1.
+        split = rule.compares_costs and not same_batch
+        step = _step(
+            obj, rule, state, key_at(it if split else it + 1), log_bounds, max_retries, split
+        )
+        if split:
             step = _reevaluate(obj, step, key_at(it + 1))
         if isinstance(step, str):
             message = f"stopped at iteration {it}: {step}; returning the best controller so far"
@@ -242,14 +249,18 @@ class _Step:
     scale: float
 
 
-def _step(obj, rule, state, key, log_bounds, max_retries):
-    """The accepted trial, or a string saying why none was."""
+def _step(obj, rule, state, key, log_bounds, max_retries, value_only=False):
+    """The accepted trial (its gradient None if `value_only`), or a string saying why
+    none was."""
     inv_j0 = 1.0 / state.j0
     g = {p: np.asarray(v) * inv_j0 for p, v in state.g.items()}  # ∇(J/J0)
     scale, failed = 1.0, 0
     for _ in range(max_retries + 1):
         cand, rule_state = rule.propose(state.theta, state.rule_state, g, scale, log_bounds)
-        c, g_new, ok = obj.evaluate(cand, key)
+        if value_only:
+            (c, ok), g_new = obj.evaluate_value(cand, key), None
+        else:
+            c, g_new, ok = obj.evaluate(cand, key)
         if ok and rule.accepts(state.c * inv_j0, c * inv_j0, state.theta, cand, g):
             return _Step(cand, rule.accepted(rule_state, scale), c, g_new, scale)
         failed += not ok

@@ -514,8 +514,9 @@ def test_robust_tuning_fixed_sample_is_deterministic(resampled):
     )
     assert np.all(np.isfinite(r.history["cost"]))
     np.testing.assert_array_equal(r.history["cost"], np.full(3, r.initial_cost))
-    # `resample` and the optimizer live outside the compiled objective: no retrace.
-    assert resampled.traces <= 1 and r.traces == 0
+    # `resample` and the optimizer live outside the compiled objective: no retrace (the
+    # resampled run traced the gradient and the line search's cost-only program).
+    assert resampled.traces <= 2 and r.traces == 0
     np.testing.assert_allclose(r.initial_cost, resampled.initial_cost, rtol=1e-12)
 
 
