@@ -7,6 +7,7 @@ simulation -> metrics and cost -> tuning -> sweeps.
 from . import checkpoint as checkpoint
 from . import metrics as metrics
 from . import parallel as parallel
+from . import plants as plants
 from .conditions import Conditions as Conditions
 from .controllers import AbstractController as AbstractController
 from .controllers import ComputedTorqueController as ComputedTorqueController
