@@ -1,4 +1,4 @@
-"""Physical parameters of one Octarm-style section (PAPER.md §1)."""
+"""Physical parameters of an Octarm-style section of N modules (PAPER.md §1)."""
 
 from __future__ import annotations
 
@@ -18,7 +18,8 @@ _DEFAULT_C = ((6.0, 6.0), (5.0, 5.0), (4.0, 4.0))  # N s/m
 _DEFAULT_S0 = (0.2, 0.2, 0.2)  # m, unloaded module lengths
 _DEFAULT_G = 9.81  # m/s^2
 
-_SHAPES = {"m": (3,), "I": (3,), "k": (3, 2), "c": (3, 2), "l": (), "s0": (3,), "g": ()}
+# Shapes per field, with N the number of modules (read from `m`); l and g are scalars.
+_SHAPES = {"m": ("N",), "I": ("N",), "k": ("N", 2), "c": ("N", 2), "l": (), "s0": ("N",), "g": ()}
 
 
 def is_traced(x) -> bool:
@@ -51,31 +52,34 @@ def check_values(owner: str, name: str, x, *, positive: bool = False, nonneg: bo
 
 
 class ArmParams(eqx.Module):
-    """Physical parameters of the three-module arm (PAPER.md §1, eq 1-6).
+    """Physical parameters of an N-module arm (PAPER.md §1, eq 1-6, for any N ≥ 1).
 
     **Arguments** (SI units; every one has a documented default, gdsmc's own choice since
-    the paper gives none):
+    the paper gives none; the defaults are the paper's three modules):
 
-    - `m`: (3,) module masses, at each rod's centre. Default (0.5, 0.4, 0.3) kg.
-    - `I`: (3,) rod inertias. Default m_i l²/12 (a thin rod).
-    - `k`: (3, 2) springs, `k[i, a]` along actuator a+1 of module i+1. Default
+    - `m`: (N,) module masses, at each rod's centre. Default (0.5, 0.4, 0.3) kg.
+    - `I`: (N,) rod inertias. Default m_i l²/12 (a thin rod).
+    - `k`: (N, 2) springs, `k[i, a]` along actuator a+1 of module i+1. Default
       ((800, 800), (600, 600), (400, 400)) N/m.
-    - `c`: (3, 2) dampers, likewise. Default ((6, 6), (5, 5), (4, 4)) N s/m.
+    - `c`: (N, 2) dampers, likewise. Default ((6, 6), (5, 5), (4, 4)) N s/m.
     - `l`: () rod length, the spacing of the two actuators. Default 0.1 m.
-    - `s0`: (3,) unloaded module lengths. Default (0.2, 0.2, 0.2) m.
+    - `s0`: (N,) unloaded module lengths. Default (0.2, 0.2, 0.2) m.
     - `g`: () gravity, along n3 (the arm hangs). Default 9.81 m/s².
 
-    Refuses (`ValueError` naming the field and value) non-positive m, I, k, l, s0, negative c,
-    NaN or inf, and wrong shapes. Value checks are skipped for JAX tracers; shape checks
-    never are.
+    N is read from `m` (at least 1); the other per-module fields must agree with it.
+    `ArmParams.uniform(N)` discretises one continuum into N equal modules.
+
+    Refuses (`ValueError` naming the field and value, or the fields and shapes) N = 0,
+    shapes that disagree, non-positive m, I, k, l, s0, negative c, NaN or inf. Value checks
+    are skipped for JAX tracers; shape checks never are.
     """
 
-    m: Float[Array, "3"]
-    I: Float[Array, "3"]
-    k: Float[Array, "3 2"]
-    c: Float[Array, "3 2"]
+    m: Float[Array, " N"]
+    I: Float[Array, " N"]
+    k: Float[Array, "N 2"]
+    c: Float[Array, "N 2"]
     l: Float[Array, ""]
-    s0: Float[Array, "3"]
+    s0: Float[Array, " N"]
     g: Float[Array, ""]
 
     def __init__(
@@ -97,15 +101,85 @@ class ArmParams(eqx.Module):
         self.g = as_float_array(g)
 
     def __check_init__(self):
-        for name, shape in _SHAPES.items():
+        m_shape = self.m.shape
+        if len(m_shape) != 1:
+            raise ValueError(f"ArmParams.m must have shape (N,), got shape {m_shape}")
+        if m_shape[0] < 1:
+            raise ValueError(
+                f"ArmParams.m must have at least one module (N >= 1), got shape {m_shape}"
+            )
+        n = m_shape[0]
+        for name, spec in _SHAPES.items():
+            shape = tuple(n if d == "N" else d for d in spec)
             got = getattr(self, name).shape
             if got != shape:
-                raise ValueError(f"ArmParams.{name} must have shape {shape}, got shape {got}")
+                per_module = " (N = {n} modules, from ArmParams.m with shape {m})"
+                where = per_module.format(n=n, m=m_shape) if "N" in spec else ""
+                raise ValueError(
+                    f"ArmParams.{name} must have shape {shape}{where}, got shape {got}"
+                )
         # l before I: the default I = m l²/12 inherits a bad l, and the message must name l.
         for name in ("m", "l", "I", "k", "s0"):
             check_values("ArmParams", name, getattr(self, name), positive=True)
         check_values("ArmParams", "c", self.c, nonneg=True)
         check_values("ArmParams", "g", self.g)
+
+    @property
+    def n_modules(self) -> int:
+        """N, the number of modules (static: read from the shapes)."""
+        return self.m.shape[0]
+
+    @classmethod
+    def uniform(
+        cls,
+        n_modules: int,
+        mass=1.2,
+        length=0.6,
+        stiffness=200.0,
+        damping=5.0 / 3.0,
+        l=_DEFAULT_L,
+        g=_DEFAULT_G,
+    ) -> ArmParams:
+        """One continuum of fixed total mass, rest length, stiffness and damping, cut into
+        `n_modules` equal modules, so that arms with different N describe the same body:
+
+            m_i = M/N,  s0_i = L0/N,  k_i = N k̄,  c_i = N c̄,  I_i = m_i l²/12.
+
+        N springs of N k̄ in series stretch like one of k̄, so the total axial stiffness is
+        k̄ per actuator (2 k̄ for the pair) whatever N. In bending, module i resists its angle
+        with (k_i1 + k_i2) l²/4 = N k̄ l²/2 N m/rad; N such joints in series bend under a
+        moment τ by N τ/(N k̄ l²/2) in all: the total bending stiffness k̄ l²/2 is fixed too.
+        The dampers scale the same way (a series of N dampers of N c̄ is one of c̄), the
+        masses and lengths are shared out, and each rod's inertia is a thin rod's.
+
+        **Arguments:**
+        - `n_modules`: N ≥ 1.
+        - `mass`: M, the total mass [kg]. Default 1.2 (the default arm's).
+        - `length`: L0, the total rest length [m]. Default 0.6 (the default arm's).
+        - `stiffness`: k̄, the whole continuum's stiffness per actuator [N/m], scalar or
+          (2,) for the two actuators. Default 200, so that N = 3 gives k_i = 600, the
+          default arm's middle module.
+        - `damping`: c̄, likewise [N s/m]. Default 5/3 (c_i = 5 at N = 3).
+        - `l`, `g`: as in `ArmParams`.
+        """
+        if isinstance(n_modules, bool) or int(n_modules) != n_modules or n_modules < 1:
+            raise ValueError(
+                f"ArmParams.uniform: n_modules must be an integer >= 1, got {n_modules!r}"
+            )
+        n = int(n_modules)
+        for name, value in (("mass", mass), ("length", length), ("stiffness", stiffness)):
+            check_values("ArmParams.uniform", name, value, positive=True)
+        check_values("ArmParams.uniform", "damping", damping, nonneg=True)
+        ones = jnp.ones(n, jnp.result_type(float))
+        pair = jnp.ones((n, 2), ones.dtype)
+        return cls(
+            m=ones * (as_float_array(mass) / n),
+            k=pair * (n * as_float_array(stiffness)),
+            c=pair * (n * as_float_array(damping)),
+            l=l,
+            s0=ones * (as_float_array(length) / n),
+            g=g,
+        )
 
     def perturbed(self, key: PRNGKeyArray, rel: float) -> ArmParams:
         """The "partly uncertain" arm: m, I, k and c each multiplied, entry by entry, by an

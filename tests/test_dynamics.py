@@ -487,8 +487,14 @@ def test_forced_equilibrium():
         ("k", ((800, math.inf), (600, 600), (400, 400)), r"ArmParams\.k must be finite, got .*inf"),
         ("g", math.nan, r"ArmParams\.g must be finite, got nan"),
         ("c", ((6, 6), (5, 5), (4, -math.inf)), r"ArmParams\.c must be finite, got .*-inf"),
-        ("m", (0.5, 0.4), r"ArmParams\.m must have shape \(3,\), got shape \(2,\)"),
-        ("k", np.ones((2, 3)), r"ArmParams\.k must have shape \(3, 2\), got shape \(2, 3\)"),
+        # N is read from m: two masses make a 2-module arm, which the 3-module k refuses
+        (
+            "m",
+            (0.5, 0.4),
+            r"ArmParams\.k must have shape \(2, 2\) \(N = 2 modules, from ArmParams\.m with "
+            r"shape \(2,\)\), got shape \(3, 2\)",
+        ),
+        ("k", np.ones((2, 3)), r"ArmParams\.k must have shape \(3, 2\) \(N = 3 .*, got shape \(2, 3\)"),
         ("l", (0.1, 0.1), r"ArmParams\.l must have shape \(\), got shape \(2,\)"),
     ],
 )
@@ -518,7 +524,7 @@ def test_traced_values_skip_checks_but_not_shapes():
 
     # A negative mass is unknowable at trace time: no error.
     _close(total_mass(jnp.array([-1.0, 0.5, 0.3])), -0.2)
-    with pytest.raises(ValueError, match=r"ArmParams\.m must have shape \(3,\), got shape \(2,\)"):
+    with pytest.raises(ValueError, match=r"ArmParams\.k must have shape \(2, 2\) \(N = 2 mod"):
         total_mass(jnp.array([0.5, 0.3]))
 
 
