@@ -20,26 +20,76 @@ Three = tuple[float, float, float]
 Pairs = tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
 
 
+Floats = tuple[float, ...]
+PairsN = tuple[tuple[float, float], ...]
+
+
 @dataclasses.dataclass(frozen=True)
 class ArmConfig:
-    """The arm (gdsmc.ArmParams; the paper gives no values, these are gdsmc's defaults)."""
+    """The arm (gdsmc.ArmParams; the paper gives no values, these are gdsmc's defaults).
 
-    m: Three = (0.5, 0.4, 0.3)
+    N modules either from the arrays (N = their length, three by default) or, with
+    `modules`, the same continuum cut into N equal modules (gdsmc.ArmParams.uniform: total
+    mass 1.2 kg, length 0.6 m, stiffness 200 N/m and damping 5/3 N s/m per actuator line;
+    l and g from below; the arrays are then ignored).
+    """
+
+    m: Floats = (0.5, 0.4, 0.3)
     """module masses [kg]"""
-    I: Three | None = None
+    I: Floats | None = None
     """rod inertias [kg m²]; default m l²/12"""
-    k: Pairs = ((800.0, 800.0), (600.0, 600.0), (400.0, 400.0))
+    k: PairsN = ((800.0, 800.0), (600.0, 600.0), (400.0, 400.0))
     """springs k[i, a] [N/m]"""
-    c: Pairs = ((6.0, 6.0), (5.0, 5.0), (4.0, 4.0))
+    c: PairsN = ((6.0, 6.0), (5.0, 5.0), (4.0, 4.0))
     """dampers c[i, a] [N s/m]"""
     l: float = 0.1
     """rod length (actuator spacing) [m]"""
-    s0: Three = (0.2, 0.2, 0.2)
+    s0: Floats = (0.2, 0.2, 0.2)
     """unloaded module lengths [m]"""
     g: float = 9.81
     """gravity [m/s²]"""
     rotation: Literal["as_printed", "absolute"] = "as_printed"
     """rotational kinetic energy: eq 4 as printed, or with absolute rod angles"""
+    modules: int | None = None
+    """N: the uniform N-module arm instead of the arrays (default: the arrays)"""
+
+    @property
+    def n_modules(self) -> int:
+        return len(self.m) if self.modules is None else self.modules
+
+    def check(self):
+        """Refuse bad values and inconsistent lengths, naming the field, before anything
+        compiles."""
+        if self.modules is not None:
+            check(self.modules >= 1, "arm.modules", self.modules, "must be >= 1")
+        else:
+            check(len(self.m) >= 1, "arm.m", self.m, "needs at least one module")
+            n = len(self.m)
+            for name in ("I", "k", "c", "s0"):
+                value = getattr(self, name)
+                if value is not None:
+                    check(len(value) == n, f"arm.{name}", value, f"needs {n} entries, as arm.m")
+            for name in ("m", "k", "s0"):
+                finite_positive(f"arm.{name}", getattr(self, name))
+            if self.I is not None:
+                finite_positive("arm.I", self.I)
+            flat_c = [x for row in self.c for x in row]
+            check(all(math.isfinite(x) and x >= 0 for x in flat_c), "arm.c", self.c, "must be >= 0")
+        finite_positive("arm.l", self.l)
+        check(math.isfinite(self.g), "arm.g", self.g, "must be finite")
+
+    def build(self):
+        """The `gdsmc.ContinuumArm` (imports lazily, so a script can configure JAX first)."""
+        import gdsmc
+
+        self.check()
+        if self.modules is None:
+            params = gdsmc.ArmParams(
+                m=self.m, I=self.I, k=self.k, c=self.c, l=self.l, s0=self.s0, g=self.g
+            )
+        else:
+            params = gdsmc.ArmParams.uniform(self.modules, l=self.l, g=self.g)
+        return gdsmc.ContinuumArm(params, rotation=self.rotation)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -62,18 +62,29 @@ def forward_dynamics(plant: Plant, q, qd, Q) -> Float[Array, " n"]:
 
 
 def _prefix(x: Float[Array, "... N"]) -> Float[Array, "... N"]:
-    """Σ_{k<j} x_k along the last axis (exclusive prefix sums): ψ̇ = A θ̇."""
-    zero = jnp.zeros_like(x[..., :1])
-    return jnp.concatenate([zero, jnp.cumsum(x[..., :-1], axis=-1)], axis=-1)
+    """Σ_{k<j} x_k along the last axis (exclusive prefix sums): ψ̇ = A θ̇.
+
+    A running sum over the N entries, N - 1 vector adds: XLA's CPU backend fuses them with
+    the code around them, where `jnp.cumsum` (a reduce-window) is a kernel of its own, and
+    batched over the closed loop's Jacobian tangents several times slower."""
+    acc = jnp.zeros_like(x[..., 0])
+    out = [acc]
+    for k in range(x.shape[-1] - 1):
+        acc = acc + x[..., k]
+        out.append(acc)
+    return jnp.stack(out, axis=-1)
 
 
 def _suffix(x: Float[Array, "... N"], axis: int = -1) -> Float[Array, "... N"]:
     """Σ_{k>j} x_k along `axis` (exclusive suffix sums): Aᵀ y, which maps generalized forces
-    on the absolute angles ψ to the bend angles θ."""
+    on the absolute angles ψ to the bend angles θ. A running sum, as in `_prefix`."""
     x = jnp.moveaxis(x, axis, -1)
-    tail = jnp.cumsum(x[..., :0:-1], axis=-1)[..., ::-1]  # Σ_{k≥j+1} for j = 0..N-2
-    out = jnp.concatenate([tail, jnp.zeros_like(x[..., :1])], axis=-1)
-    return jnp.moveaxis(out, -1, axis)
+    acc = jnp.zeros_like(x[..., 0])
+    out = [acc]
+    for k in range(x.shape[-1] - 1, 0, -1):
+        acc = acc + x[..., k]
+        out.append(acc)
+    return jnp.moveaxis(jnp.stack(out[::-1], axis=-1), -1, axis)
 
 
 class _Geometry(eqx.Module):
@@ -231,7 +242,30 @@ class ContinuumArm(eqx.Module):
         S = jnp.where(diag, 0.0, sin[:, None] * cos[None, :] - cos[:, None] * sin[None, :])
         return _Geometry(sin, cos, C.astype(theta.dtype), S.astype(theta.dtype))
 
+    @property
+    def _closed_form(self) -> bool:
+        """Whether the terms take the 3-module closed form (below) over the general code."""
+        return self.n_modules == 3
+
     def mass_matrix(self, q: Float[Array, " q"]) -> Float[Array, "q q"]:
+        """D(q) = ∂²T/∂q̇² (eq 4, 13): `_mass_matrix_n`, or its closed form for N = 3."""
+        return self._mass_matrix_3(q) if self._closed_form else self._mass_matrix_n(q)
+
+    def bias(self, q: Float[Array, " q"], qd: Float[Array, " q"]) -> Float[Array, " q"]:
+        """C(q, q̇) q̇ + ∂R/∂q̇ + ∂P/∂q (eq 13): `_bias_n`, or its closed form for N = 3."""
+        return self._bias_3(q, qd) if self._closed_form else self._bias_n(q, qd)
+
+    def input_matrix(self, q: Float[Array, " q"]) -> Float[Array, "q q"]:
+        """F_coeff(q) (eq 7-12, 14): `_input_matrix_n`, or its closed form for N = 3."""
+        return self._input_matrix_3(q) if self._closed_form else self._input_matrix_n(q)
+
+    def actuator_forces(self, q: Float[Array, " q"], u: Float[Array, " q"]) -> Float[Array, " q"]:
+        """F with F_coeff(q) F = u: `_actuator_forces_n`, or its closed form for N = 3."""
+        if self._closed_form:
+            return self._actuator_forces_3(q, u)
+        return self._actuator_forces_n(q, u)
+
+    def _mass_matrix_n(self, q: Float[Array, " q"]) -> Float[Array, "q q"]:
         """D(q) = ∂²T/∂q̇² = Σ_i m_i J_iᵀ J_i + the rotational block (eq 4), J_i = ∂p_i/∂q.
 
         With v_j = ṡ_j e_j + s_j ψ̇_j e'_j the velocity module j adds, T's translational
@@ -278,7 +312,7 @@ class ContinuumArm(eqx.Module):
         """∂R/∂q̇."""
         return self._actuator_generalized(self.params.c * self._actuator_extensions(qd))
 
-    def bias(self, q: Float[Array, " q"], qd: Float[Array, " q"]) -> Float[Array, " q"]:
+    def _bias_n(self, q: Float[Array, " q"], qd: Float[Array, " q"]) -> Float[Array, " q"]:
         """C(q, q̇) q̇ + ∂R/∂q̇ + ∂P/∂q: all of eq 13 but D q̈ and the input.
 
         For T = ½ Σ m_i |J_i q̇|² + ½ θ̇ᵀ I_rot θ̇ (I_rot constant), Lagrange's velocity
@@ -320,13 +354,13 @@ class ContinuumArm(eqx.Module):
         Lam = _suffix(lever, axis=1).T  # [i, j] = Σ_{m>i} lever[j, m]
         return 0.5 * self.params.l, U.astype(s.dtype), Lam
 
-    def input_matrix(self, q: Float[Array, " q"]) -> Float[Array, "q q"]:
+    def _input_matrix_n(self, q: Float[Array, " q"]) -> Float[Array, "q q"]:
         """F_coeff(q), eq 7-12 and 14 for N modules: generalized forces Q = F_coeff(q) F.
 
         For module j ≥ i (zero for j < i), both actuators: row s_i, cos(θ_i + ... + θ_{j-1})
         (1 for j = i); row θ_i, ±l/2 (+ actuator 1, - actuator 2) plus the lever arm of
         module j's axial force about joint i, Σ_{m=i+1}^{j-1} s_m sin(θ_m + ... + θ_{j-1}).
-        For N = 3 it is PAPER.md's matrix; det = lᴺ.
+        For N = 3 it is PAPER.md's matrix; |det| = lᴺ.
         """
         h, U, Lam = self._force_map(q)
         n = self.n_modules
@@ -335,9 +369,11 @@ class ContinuumArm(eqx.Module):
         rows_t = jnp.stack([h * T + Lam, -h * T + Lam], axis=-1).reshape(n, 2 * n)
         return jnp.concatenate([rows_s, rows_t])
 
-    def actuator_forces(self, q: Float[Array, " q"], u: Float[Array, " q"]) -> Float[Array, " q"]:
+    def _actuator_forces_n(
+        self, q: Float[Array, " q"], u: Float[Array, " q"]
+    ) -> Float[Array, " q"]:
         """F with F_coeff(q) F = u, in closed form, O(N²): F_coeff is block-triangular in
-        the per-module sums σ and differences δ (det = lᴺ ≠ 0).
+        the per-module sums σ and differences δ (|det| = lᴺ ≠ 0).
 
         U σ = u_s has the explicit inverse V (Φ_i = Σ_{j≥i} σ_j e_j, the force carried
         through module i, obeys u_i = e_i·Φ_i and Φ_i = u_i e_i + (e'_i·Φ_{i+1}) e'_i):
@@ -354,17 +390,21 @@ class ContinuumArm(eqx.Module):
 
     def _force_sum_inverse(self, geo: _Geometry) -> Float[Array, "N N"]:
         """V = U⁻¹ (see `actuator_forces`), from the bends' cos θ_i = C_i+1,i and
-        sin θ_i = S_i+1,i (no new transcendentals): the products of cosines are cumulative
-        products along each row, O(N²)."""
+        sin θ_i = S_i+1,i (no new transcendentals): the products of cosines are running
+        products over the columns, O(N²)."""
         n = self.n_modules
         if n == 1:
             return jnp.ones((1, 1), geo.C.dtype)
         c, sn = jnp.diagonal(geo.C, -1), jnp.diagonal(geo.S, -1)  # cos θ_i, sin θ_i, i < N-1
-        i, l = np.arange(n)[:, None], np.arange(n - 1)[None, :]
-        # [i, l] = Π_{l'=i+1}^{l} cos θ_l' (1 where the range is empty)
-        products = jnp.cumprod(jnp.where(l >= i + 1, c[None, :], 1.0), axis=1)
-        ones = jnp.ones((n, 2), c.dtype)
-        products = jnp.concatenate([ones, products[:, : n - 2]], axis=1)  # column k: l = k-2
+        i = np.arange(n)
+        # column k of `products`: Π_{l=i+1}^{k-2} cos θ_l in row i (1 where the range is
+        # empty), by a running product over the columns (vector multiplies that fuse)
+        column, columns = jnp.ones(n, c.dtype), [jnp.ones(n, c.dtype)] * 2
+        for k in range(2, n):
+            column = jnp.where(k - 2 >= i + 1, column * c[k - 2], column)
+            columns.append(column)
+        products = jnp.stack(columns[:n], axis=1)
+        i = i[:, None]
         pad = jnp.zeros_like(c[:1])
         s_row, s_col = jnp.concatenate([sn, pad]), jnp.concatenate([pad, sn])  # θ_i, θ_k-1
         c_row = jnp.concatenate([c, pad])
@@ -372,6 +412,143 @@ class ContinuumArm(eqx.Module):
         far = jnp.where(k >= i + 2, s_row[:, None] * s_col[None, :] * products, 0.0)
         near = jnp.where(k == i + 1, -c_row[:, None], 0.0)
         return jnp.where(k == i, 1.0, near + far).astype(geo.C.dtype)
+
+    # --- N = 3: the closed form, entry by entry ----------------------------------------------
+    # The three-module arm's terms as gdsmc wrote them before the N-module arm, kept as its
+    # fast path: the general code's Jacobians cost 2-7x theirs at N = 3 (the forward solve of
+    # the step test 1.8x; benchmarks/n_modules.py), and they agree with it to 1e-13
+    # (tests/test_n_modules.py).
+
+    def _trig3(self, q: Float[Array, "6"]):
+        """(sin θ1, cos θ1, sin θ2, cos θ2, sin(θ1+θ2), cos(θ1+θ2)): all the model's
+        transcendentals, from four library calls (the angle sums by their formulas).
+
+        The `dot` with the identity is there for XLA's CPU backend: it fuses a sine into
+        every kernel that reads it (35 libm calls per closed-loop evaluation, where 6
+        differ: half of a sweep's run time), and it splits kernels with transcendentals
+        across threads, which on a small machine costs more than it saves. A dot is a
+        library call that nothing fuses with, so the four values are computed once and
+        read. Measured (benchmarks/README.md): the forward solve 2x faster unpinned, a
+        sweep 30%."""
+        t1, t2 = q[3], q[4]
+        raw = jnp.stack([jnp.sin(t1), jnp.cos(t1), jnp.sin(t2), jnp.cos(t2)])
+        S1, C1, S2, C2 = jnp.dot(raw, jnp.eye(4, dtype=raw.dtype))
+        return S1, C1, S2, C2, S1 * C2 + C1 * S2, C1 * C2 - S1 * S2
+
+    def _mass_matrix_3(self, q: Float[Array, "6"]) -> Float[Array, "6 6"]:
+        """D(q) = ∂²T/∂q̇² = Σ_i m_i J_iᵀ J_i + the rotational block (eq 4), J_i = ∂p_i/∂q.
+
+        In closed form, entry by entry: with e(φ) = (sin φ, cos φ), its derivative e'(φ)
+        and p_3 = s1 n3 + s2 e(θ1) + s3 e(θ1 + θ2), the columns of J_i are unit vectors
+        and lengths times their perpendiculars, so every entry is masses times lengths
+        times the cosine of an angle between two columns (M2 = m2 + m3, M3 = m3).
+        Elementwise code fuses where autodiff of the kinematics leaves small dots (tests:
+        against ∂²T/∂q̇² written out by hand and by autodiff).
+        """
+        p = self.params
+        s2, s3 = q[1], q[2]
+        m1, m2, m3 = p.m[0], p.m[1], p.m[2]
+        M1, M2, M3 = m1 + m2 + m3, m2 + m3, m3
+        S1, C1, S2, C2, Sb, Cb = self._trig3(q)
+        R = self._rotational_inertia(s2.dtype)
+        zero = jnp.zeros_like(s2)
+        d03 = -(M2 * s2 * S1 + M3 * s3 * Sb)
+        d04, d13, d23 = -M3 * s3 * Sb, -M3 * s3 * S2, M3 * s2 * S2
+        d33 = M2 * s2**2 + M3 * (s3**2 + 2 * s2 * s3 * C2) + R[0, 0]
+        d34 = M3 * (s3**2 + s2 * s3 * C2) + R[0, 1]
+        d44 = M3 * s3**2 + R[1, 1]
+        rows = [
+            [M1 + zero, M2 * C1, M3 * Cb, d03, d04, zero],
+            [M2 * C1, M2 + zero, M3 * C2, d13, d13, zero],
+            [M3 * Cb, M3 * C2, M3 + zero, d23, zero, zero],
+            [d03, d13, d23, d33, d34, R[0, 2] + zero],
+            [d04, d13, zero, d34, d44, R[1, 2] + zero],
+            [zero, zero, zero, R[2, 0] + zero, R[2, 1] + zero, R[2, 2] + zero],
+        ]
+        return jnp.stack([jnp.stack(r) for r in rows])
+
+    def _bias_3(self, q: Float[Array, "6"], qd: Float[Array, "6"]) -> Float[Array, "6"]:
+        """C(q, q̇) q̇ + ∂R/∂q̇ + ∂P/∂q: all of eq 13 but D q̈ and the input, in closed form.
+
+        For T = ½ Σ m_i |J_i q̇|² + ½ θ̇ᵀ I_rot θ̇ (I_rot constant), Lagrange's velocity
+        products reduce to C q̇ = Σ_i m_i J_iᵀ a_i with a_i = J̇_i q̇, the mass's
+        acceleration at q̈ = 0: a_2 = 2 ṡ2 θ̇1 e'(θ1) - s2 θ̇1² e(θ1) and a_3 = a_2 + b_3,
+        b_3 = 2 ṡ3 ω e'(θ1 + θ2) - s3 ω² e(θ1 + θ2), ω = θ̇1 + θ̇2 (e and e' as in
+        `mass_matrix`); below, their projections on the columns of J_i. The tests check
+        the whole against Ḋ q̇ - ∂T/∂q from the Christoffel symbols of autodiff's ∂D/∂q,
+        against Lagrange's equations by autodiff of T, P and R, and against
+        Euler-Lagrange by finite differences.
+        """
+        p = self.params
+        s2, s3 = q[1], q[2]
+        _, v2, v3, w1, w2, _ = qd
+        M2, M3 = p.m[1] + p.m[2], p.m[2]
+        S1, C1, S2, C2, Sb, Cb = self._trig3(q)
+        wb = w1 + w2
+        # a_2, b_3 on the directions they meet: n3, e(θ1), e'(θ1), e(θ1+θ2), e'(θ1+θ2)
+        a2_z = -2 * v2 * w1 * S1 - s2 * w1**2 * C1
+        b3_z = -2 * v3 * wb * Sb - s3 * wb**2 * Cb
+        a2_ea, a2_na = -s2 * w1**2, 2 * v2 * w1
+        b3_ea = -2 * v3 * wb * S2 - s3 * wb**2 * C2
+        b3_na = 2 * v3 * wb * C2 - s3 * wb**2 * S2
+        a3_eb = 2 * v2 * w1 * S2 - s2 * w1**2 * C2 - s3 * wb**2
+        a3_nb = 2 * v2 * w1 * C2 + s2 * w1**2 * S2 + 2 * v3 * wb
+        zero = jnp.zeros_like(s2)
+        coriolis = jnp.stack(
+            [
+                M2 * a2_z + M3 * b3_z,
+                M2 * a2_ea + M3 * b3_ea,
+                M3 * a3_eb,
+                s2 * (M2 * a2_na + M3 * b3_na) + s3 * M3 * a3_nb,
+                s3 * M3 * a3_nb,
+                zero,
+            ]
+        )
+        gravity = p.g * jnp.stack(
+            [
+                -(p.m[0] + M2) + zero,
+                -M2 * C1,
+                -M3 * Cb,
+                M2 * s2 * S1 + M3 * s3 * Sb,
+                M3 * s3 * Sb,
+                zero,
+            ]
+        )
+        springs = p.k * (self._actuator_extensions(q) - p.s0[:, None])
+        dampers = p.c * self._actuator_extensions(qd)
+        return coriolis + gravity + self._actuator_generalized(springs + dampers)
+
+    def _input_matrix_3(self, q: Float[Array, "6"]) -> Float[Array, "6 6"]:
+        """F_coeff(q), eq 7-12 and 14: generalized forces Q = F_coeff(q) F."""
+        h = 0.5 * self.params.l
+        s2 = q[1]
+        _, c1, S2, c2, _, c12 = self._trig3(q)
+        y = s2 * S2
+        one, zero = jnp.ones_like(c1), jnp.zeros_like(c1)
+        hh = h * one
+        rows = [
+            [one, one, c1, c1, c12, c12],
+            [zero, zero, one, one, c2, c2],
+            [zero, zero, zero, zero, one, one],
+            [hh, -hh, hh, -hh, h + y, -h + y],
+            [zero, zero, hh, -hh, hh, -hh],
+            [zero, zero, zero, zero, hh, -hh],
+        ]
+        return jnp.stack([jnp.stack(r) for r in rows])
+
+    def _actuator_forces_3(self, q: Float[Array, "6"], u: Float[Array, "6"]) -> Float[Array, "6"]:
+        """F with F_coeff(q) F = u, in closed form: F_coeff is block-triangular in the
+        per-module sums F_1i + F_2i and differences F_1i - F_2i (det = l³ ≠ 0)."""
+        h = 0.5 * self.params.l
+        s2 = q[1]
+        _, C1, S2, C2, _, Cb = self._trig3(q)
+        y = s2 * S2
+        sum3, diff3 = u[2], u[5] / h
+        sum2, diff2 = u[1] - C2 * sum3, u[4] / h - diff3
+        sum1 = u[0] - C1 * sum2 - Cb * sum3
+        diff1 = (u[3] - y * sum3) / h - diff2 - diff3
+        sums, diffs = jnp.stack([sum1, sum2, sum3]), jnp.stack([diff1, diff2, diff3])
+        return jnp.stack([sums + diffs, sums - diffs], axis=-1).reshape(6) / 2
 
     def acceleration(self, q: Float[Array, " q"], qd: Float[Array, " q"], F: Float[Array, " q"]):
         """q̈ from D q̈ + bias = F_coeff F (eq 13)."""

@@ -76,8 +76,26 @@ def _unrolled_spd_solve_jvp(primals, tangents):
     return x, _cholesky_solve(L, b_dot - matvec(A_dot, x))
 
 
+@jax.custom_jvp
+def _lapack_spd_solve(A, b):
+    return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A), b)
+
+
+@_lapack_spd_solve.defjvp
+def _lapack_spd_solve_jvp(primals, tangents):
+    # As for the unrolled solve: the tangents reuse the primal's factor. Batched over the
+    # tangents (the Jacobian's jvp), the triangular solves take them as columns of one
+    # right-hand side, where differentiating the factorisation batched LAPACK calls
+    # (an N = 6 arm's closed-loop Jacobian: 162 -> see benchmarks/README.md).
+    A, b = primals
+    A_dot, b_dot = tangents
+    factor = jax.scipy.linalg.cho_factor(A)
+    x = jax.scipy.linalg.cho_solve(factor, b)
+    return x, jax.scipy.linalg.cho_solve(factor, b_dot - matvec(A_dot, x))
+
+
 def spd_solve(A: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
     """x = A⁻¹ b for symmetric positive definite A (a mass matrix)."""
     if A.shape[0] > _UNROLL_MAX:
-        return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A), b)
+        return _lapack_spd_solve(A, b)
     return _unrolled_spd_solve(A, b)

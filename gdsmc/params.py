@@ -170,14 +170,16 @@ class ArmParams(eqx.Module):
         for name, value in (("mass", mass), ("length", length), ("stiffness", stiffness)):
             check_values("ArmParams.uniform", name, value, positive=True)
         check_values("ArmParams.uniform", "damping", damping, nonneg=True)
-        ones = jnp.ones(n, jnp.result_type(float))
-        pair = jnp.ones((n, 2), ones.dtype)
+
+        def per_module(x, shape):
+            return jnp.broadcast_to(as_float_array(x), shape)
+
         return cls(
-            m=ones * (as_float_array(mass) / n),
-            k=pair * (n * as_float_array(stiffness)),
-            c=pair * (n * as_float_array(damping)),
+            m=per_module(mass, (n,)) / n,
+            k=per_module(stiffness, (n, 2)) * n,
+            c=per_module(damping, (n, 2)) * n,
             l=l,
-            s0=ones * (as_float_array(length) / n),
+            s0=per_module(length, (n,)) / n,
             g=g,
         )
 

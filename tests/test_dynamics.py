@@ -494,7 +494,11 @@ def test_forced_equilibrium():
             r"ArmParams\.k must have shape \(2, 2\) \(N = 2 modules, from ArmParams\.m with "
             r"shape \(2,\)\), got shape \(3, 2\)",
         ),
-        ("k", np.ones((2, 3)), r"ArmParams\.k must have shape \(3, 2\) \(N = 3 .*, got shape \(2, 3\)"),
+        (
+            "k",
+            np.ones((2, 3)),
+            r"ArmParams\.k must have shape \(3, 2\) \(N = 3 .*, got shape \(2, 3\)",
+        ),
         ("l", (0.1, 0.1), r"ArmParams\.l must have shape \(\), got shape \(2,\)"),
     ],
 )
