@@ -6,9 +6,10 @@ after the general code, side by side in one process.
 Records (`records.record`; ratio = baseline_s / gdsmc_s):
 
 - `n_modules_closed_form`: the default 3-module step test (benchmarks/problem.py), forward
-  solve and one right-hand side, with the general N-module terms (gdsmc_s) against the
-  former hand-written 3-module closed form (`closed_form_arm.ClosedForm3`, baseline), in
-  alternating rounds; the notes give the largest difference of the two trajectories.
+  solve and one right-hand side, with the 3-module closed form that `ContinuumArm` runs for
+  N = 3 (gdsmc_s) against the general N-module terms on the same arm (`GeneralArm`,
+  baseline), in alternating rounds; the notes give the largest difference of the two
+  trajectories.
 - `n_modules_forward`, `n_modules_gradient`: for each N, the same body
   (`ArmParams.uniform(N)`) under the trial SMC with gains per coordinate (λ = 5, K = 50 on
   the lengths and 1 on the angles, φ = 0.2) on the same-body step (every length +6 cm / N,
@@ -38,11 +39,19 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from closed_form_arm import ClosedForm3  # noqa: E402
 from problem import PHI, step_test, tune_gradient  # noqa: E402
 from records import record  # noqa: E402
 
 import gdsmc  # noqa: E402
+
+
+class GeneralArm(gdsmc.ContinuumArm):
+    """The arm with the general N-module terms even at N = 3 (no closed-form fast path)."""
+
+    @property
+    def _closed_form(self) -> bool:
+        return False
+
 
 RHS_CALLS = 2000  # right-hand sides per timed loop: long enough that dispatch is noise
 
@@ -93,10 +102,9 @@ def rhs_costs(arm, ref, ctrl, repeats):
 
 
 def closed_form_record(t1, reps):
-    """The default 3-module step test, general terms against the former closed form."""
+    """The default 3-module step test, the closed form against the general terms."""
     arm, ref, ctrl = step_test()
-    old = ClosedForm3(arm.params, arm.rotation)
-    runs = {"general": arm, "closed": old}
+    runs = {"closed": arm, "general": GeneralArm(arm.params, arm.rotation)}
     solve = {k: (lambda a=a: gdsmc.simulate(a, ctrl, ref, t1)) for k, a in runs.items()}
     trs = {k: jax.block_until_ready(fn()) for k, fn in solve.items()}  # compile both
     times = {k: [] for k in runs}
@@ -109,16 +117,17 @@ def closed_form_record(t1, reps):
     steps = {k: int(tr.stats["num_steps"]) for k, tr in trs.items()}
     return record(
         "n_modules_closed_form",
-        s["general"],
-        "closed-form-3",
         s["closed"],
+        "general-N",
+        s["general"],
         1,
         f"default 3-module step test, {t1:g} s; forward solve (medians of {reps} alternating "
-        f"rounds) general {s['general'] * 1e3:.2f} ms, closed form {s['closed'] * 1e3:.2f} ms; "
-        f"one RHS general {rhs['general'][0] * 1e6:.2f} µs, closed form "
-        f"{rhs['closed'][0] * 1e6:.2f} µs (ratio {rhs['closed'][0] / rhs['general'][0]:.2f}); "
-        f"its Jacobian {rhs['general'][1] * 1e6:.1f} µs vs {rhs['closed'][1] * 1e6:.1f} µs; "
-        f"steps {steps['general']} vs {steps['closed']}; max |q diff| {diff:.1e}",
+        f"rounds) closed form {s['closed'] * 1e3:.2f} ms, general {s['general'] * 1e3:.2f} ms; "
+        f"one RHS closed form {rhs['closed'][0] * 1e6:.2f} µs, general "
+        f"{rhs['general'][0] * 1e6:.2f} µs (ratio {rhs['general'][0] / rhs['closed'][0]:.2f}); "
+        f"its Jacobian {rhs['closed'][1] * 1e6:.1f} µs vs {rhs['general'][1] * 1e6:.1f} µs "
+        f"(ratio {rhs['general'][1] / rhs['closed'][1]:.2f}); steps {steps['closed']} vs "
+        f"{steps['general']}; max |q diff| {diff:.1e}",
     )
 
 

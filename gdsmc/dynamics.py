@@ -62,29 +62,18 @@ def forward_dynamics(plant: Plant, q, qd, Q) -> Float[Array, " n"]:
 
 
 def _prefix(x: Float[Array, "... N"]) -> Float[Array, "... N"]:
-    """Σ_{k<j} x_k along the last axis (exclusive prefix sums): ψ̇ = A θ̇.
-
-    A running sum over the N entries, N - 1 vector adds: XLA's CPU backend fuses them with
-    the code around them, where `jnp.cumsum` (a reduce-window) is a kernel of its own, and
-    batched over the closed loop's Jacobian tangents several times slower."""
-    acc = jnp.zeros_like(x[..., 0])
-    out = [acc]
-    for k in range(x.shape[-1] - 1):
-        acc = acc + x[..., k]
-        out.append(acc)
-    return jnp.stack(out, axis=-1)
+    """Σ_{k<j} x_k along the last axis (exclusive prefix sums): ψ̇ = A θ̇."""
+    zero = jnp.zeros_like(x[..., :1])
+    return jnp.concatenate([zero, jnp.cumsum(x[..., :-1], axis=-1)], axis=-1)
 
 
 def _suffix(x: Float[Array, "... N"], axis: int = -1) -> Float[Array, "... N"]:
     """Σ_{k>j} x_k along `axis` (exclusive suffix sums): Aᵀ y, which maps generalized forces
-    on the absolute angles ψ to the bend angles θ. A running sum, as in `_prefix`."""
+    on the absolute angles ψ to the bend angles θ."""
     x = jnp.moveaxis(x, axis, -1)
-    acc = jnp.zeros_like(x[..., 0])
-    out = [acc]
-    for k in range(x.shape[-1] - 1, 0, -1):
-        acc = acc + x[..., k]
-        out.append(acc)
-    return jnp.moveaxis(jnp.stack(out[::-1], axis=-1), -1, axis)
+    tail = jnp.cumsum(x[..., :0:-1], axis=-1)[..., ::-1]  # Σ_{k≥j+1} for j = 0..N-2
+    out = jnp.concatenate([tail, jnp.zeros_like(x[..., :1])], axis=-1)
+    return jnp.moveaxis(out, -1, axis)
 
 
 class _Geometry(eqx.Module):
@@ -390,21 +379,17 @@ class ContinuumArm(eqx.Module):
 
     def _force_sum_inverse(self, geo: _Geometry) -> Float[Array, "N N"]:
         """V = U⁻¹ (see `actuator_forces`), from the bends' cos θ_i = C_i+1,i and
-        sin θ_i = S_i+1,i (no new transcendentals): the products of cosines are running
-        products over the columns, O(N²)."""
+        sin θ_i = S_i+1,i (no new transcendentals): the products of cosines are cumulative
+        products along each row, O(N²)."""
         n = self.n_modules
         if n == 1:
             return jnp.ones((1, 1), geo.C.dtype)
         c, sn = jnp.diagonal(geo.C, -1), jnp.diagonal(geo.S, -1)  # cos θ_i, sin θ_i, i < N-1
-        i = np.arange(n)
-        # column k of `products`: Π_{l=i+1}^{k-2} cos θ_l in row i (1 where the range is
-        # empty), by a running product over the columns (vector multiplies that fuse)
-        column, columns = jnp.ones(n, c.dtype), [jnp.ones(n, c.dtype)] * 2
-        for k in range(2, n):
-            column = jnp.where(k - 2 >= i + 1, column * c[k - 2], column)
-            columns.append(column)
-        products = jnp.stack(columns[:n], axis=1)
-        i = i[:, None]
+        i, l = np.arange(n)[:, None], np.arange(n - 1)[None, :]
+        # [i, l] = Π_{l'=i+1}^{l} cos θ_l' (1 where the range is empty)
+        products = jnp.cumprod(jnp.where(l >= i + 1, c[None, :], 1.0), axis=1)
+        ones = jnp.ones((n, 2), c.dtype)
+        products = jnp.concatenate([ones, products[:, : n - 2]], axis=1)  # column k: l = k-2
         pad = jnp.zeros_like(c[:1])
         s_row, s_col = jnp.concatenate([sn, pad]), jnp.concatenate([pad, sn])  # θ_i, θ_k-1
         c_row = jnp.concatenate([c, pad])

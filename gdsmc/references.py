@@ -127,13 +127,17 @@ def _check_pair(owner, a, b):
 # The step test gdsmc uses throughout (the paper gives no targets): from the arm hanging
 # at rest under gravity, lengthen every module by 2 cm (10% of s0) and bend every module by
 # 0.2 rad; large enough to excite the coupling, small enough to stay in the springs'
-# linear range.
-DEFAULT_STEP = np.array([0.02, 0.02, 0.02, 0.2, 0.2, 0.2])
+# linear range. Per coordinate, for any number of modules N.
+DEFAULT_LENGTH_STEP, DEFAULT_BEND_STEP = 0.02, 0.2  # m, rad
+DEFAULT_STEP = np.repeat([DEFAULT_LENGTH_STEP, DEFAULT_BEND_STEP], 3)  # the 3-module arm's
 
 
-def default_step(arm: ContinuumArm | None = None, amplitude=DEFAULT_STEP) -> Step:
+def default_step(arm: ContinuumArm | None = None, amplitude=None) -> Step:
     """gdsmc's step test: from the static equilibrium of `arm` (default `ContinuumArm()`)
-    to equilibrium + `amplitude` (default 2 cm on each s, 0.2 rad on each θ), at t = 0."""
+    to equilibrium + `amplitude` (default 2 cm on each s, 0.2 rad on each θ, for the arm's
+    N modules), at t = 0."""
     arm = ContinuumArm() if arm is None else arm
+    if amplitude is None:
+        amplitude = np.repeat([DEFAULT_LENGTH_STEP, DEFAULT_BEND_STEP], arm.n_modules)
     q0 = arm.equilibrium()
     return Step(q0, q0 + jnp.asarray(amplitude, q0.dtype))
