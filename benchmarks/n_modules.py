@@ -131,8 +131,9 @@ def closed_form_record(t1, reps):
     )
 
 
-def scan_records(modules, t1, reps, gradient=True):
-    """`n_modules_forward` (and `n_modules_gradient`) records for each N in `modules`."""
+def scan_records(modules, t1, reps, gradient_modules=(), mode="forward"):
+    """`n_modules_forward` records for each N in `modules`, `n_modules_gradient` for each N
+    in `gradient_modules` (`mode`: "forward" as `tune` runs it, or "reverse")."""
     rows = {}
     for n in modules:
         arm, ref, ctrl = same_body(n)
@@ -147,13 +148,14 @@ def scan_records(modules, t1, reps, gradient=True):
             jac=s_jac,
             ok=bool(tr.ok),
         )
-        if gradient:
-            grad = tune_gradient(arm, ref, ctrl, t1)
+        if n in gradient_modules:
+            grad = tune_gradient(arm, ref, ctrl, t1, mode=mode)
             g_first, s_grad, (_, _, g_ok) = timed(grad, max(1, reps // 2))
             row.update(grad=s_grad, grad_compile=g_first - s_grad, grad_ok=bool(g_ok))
         rows[n] = row
         print(n, row, flush=True)
     base = rows[modules[0]]
+    g_base = next((rows[n] for n in modules if "grad" in rows[n]), None)
     out = []
     for n, r in rows.items():
         notes = (
@@ -164,15 +166,15 @@ def scan_records(modules, t1, reps, gradient=True):
             f"first call +{r['fwd_compile']:.1f} s"
         )
         out.append(record("n_modules_forward", r["fwd"], f"N={modules[0]}", base["fwd"], n, notes))
-        if gradient:
+        if "grad" in r:
             out.append(
                 record(
                     "n_modules_gradient",
                     r["grad"],
                     f"N={modules[0]}",
-                    base["grad"],
+                    g_base["grad"],
                     n,
-                    f"{4 * n} gains, forward mode as tune runs it; {r['grad'] / r['fwd']:.1f} "
+                    f"{4 * n} gains, {mode} mode as tune runs it; {r['grad'] / r['fwd']:.1f} "
                     f"forward solves; first call +{r['grad_compile']:.1f} s; "
                     f"ok (finite, solves successful)={r['grad_ok']}",
                 )
@@ -185,12 +187,16 @@ def main(argv=None):
     parser.add_argument("--modules", type=int, nargs="+", default=[3, 6, 12, 24])
     parser.add_argument("--t1", type=float, default=10.0, help="horizon of every solve [s]")
     parser.add_argument("--reps", type=int, default=5)
-    parser.add_argument("--no-gradient", action="store_true", help="forward solves only")
+    parser.add_argument(
+        "--gradient-modules", type=int, nargs="*", default=None, help="default: --modules"
+    )
+    parser.add_argument("--gradient-mode", choices=("forward", "reverse"), default="forward")
     parser.add_argument("--json", type=pathlib.Path, help="write the records here")
     args = parser.parse_args(argv)
     records = [closed_form_record(args.t1, args.reps)]
     print(records[-1], flush=True)
-    records += scan_records(args.modules, args.t1, args.reps, not args.no_gradient)
+    grads = args.modules if args.gradient_modules is None else args.gradient_modules
+    records += scan_records(args.modules, args.t1, args.reps, grads, args.gradient_mode)
     for r in records:
         print(
             f"{r['name']:<22} {r['baseline']:<14} n={r['n']:<3} {r['gdsmc_s']:9.4f} "

@@ -80,7 +80,9 @@ class Config:
     tuning: TuningConfig = TuningConfig(steps=15, gradient="reverse")
     output: OutputConfig = OutputConfig()
     quick: bool = False
-    """the same protocol, smaller: N = 3, 6, 12 (convergence to 24), 1 s, 3 tuning steps"""
+    """the same protocol, smaller: N = 3, 6 (convergence to 24), 1 s, 2 tuning steps with
+    the finite-difference gradient (one vmapped forward solve to compile, where the exact
+    gradients' compilation alone is minutes at N = 6 on 2 cores)"""
 
 
 def resolve(cfg: Config) -> Config:
@@ -88,10 +90,10 @@ def resolve(cfg: Config) -> Config:
     if cfg.quick:
         cfg = dataclasses.replace(
             cfg,
-            modules=tuple(n for n in cfg.modules if n <= 12) or (3,),
+            modules=tuple(n for n in cfg.modules if n <= 6) or (3,),
             convergence_max=min(cfg.convergence_max, 24),
             t1=min(cfg.t1, 1.0),
-            tuning=dataclasses.replace(cfg.tuning, steps=min(cfg.tuning.steps, 3)),
+            tuning=dataclasses.replace(cfg.tuning, steps=min(cfg.tuning.steps, 2), gradient="fd"),
         )
     check(len(cfg.modules) >= 1, "modules", cfg.modules, "needs at least one N")
     check(all(n >= 1 for n in cfg.modules), "modules", cfg.modules, "every N must be >= 1")
@@ -342,7 +344,7 @@ def figures(cfg: Config, out: dict, path):
     pair = [n for n in pair if n in per_n] or ns[:1]
 
     # the arm's shape at a few instants, two N side by side
-    fig, axes = plt.subplots(1, len(pair), figsize=(5 * len(pair), 5.5), squeeze=False)
+    fig, axes = plt.subplots(1, len(pair), figsize=(3.6 * len(pair), 5.5), squeeze=False)
     for ax, n in zip(axes[0], pair, strict=False):
         r = per_n[n]
         tr = r["trajs"]["gdsmc"]
@@ -394,6 +396,8 @@ def figures(cfg: Config, out: dict, path):
             start = per_n[ns[0]]["gains"]["smc"][f"{gain}_{part}"]["mean"]
             ax.axhline(start, color=color, ls=":", lw=1)
         ax.set_xscale("log", base=2)
+        ax.set_xticks(ns, [str(n) for n in ns])
+        ax.minorticks_off()
         ax.set_yscale("log")
         ax.set_xlabel("modules N")
         ax.set_title("λ [1/s]" if gain == "lam" else "K [N, N m]")
@@ -409,6 +413,8 @@ def figures(cfg: Config, out: dict, path):
     ax.loglog(mids, conv["frequency_differences"], "-s", label="3 lowest frequencies [Hz]")
     ref_line = conv["tip_differences"][0] * (mids[0] / mids)
     ax.loglog(mids, ref_line, "k:", lw=1, label="order 1 (∝ 1/N)")
+    ax.set_xticks(mids, [str(n) for n in mids])
+    ax.minorticks_off()
     ax.set_xlabel("N (difference from N/2)")
     ax.set_ylabel("successive difference")
     ax.set_title("Convergence of the discretised body")
