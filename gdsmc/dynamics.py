@@ -18,7 +18,9 @@ to the bend angles θ by suffix sums (ψ̇ = A θ̇, A strictly lower-triangular
 are written as whole-array code, the way the closed loop evaluates them thousands of times
 per solve: it fuses into a few XLA kernels, where autodiff of the kinematics left small
 dots (the forward solve and the gradients were 2-3x slower; `benchmarks/README.md`), and
-it grows as N², not as a loop over modules. The tests derive all of it again by autodiff
+it grows as N², not as a loop over modules. N = 3 takes the former hand-written closed
+form of the three-module terms instead, entry by entry (faster there, and the same to
+1e-12; `ContinuumArm._closed_form`). The tests derive all of it again by autodiff
 of T, P and R written from the kinematics module by module, and check it against
 Euler-Lagrange by finite differences and the balance of energy.
 """
@@ -401,7 +403,7 @@ class ContinuumArm(eqx.Module):
     # --- N = 3: the closed form, entry by entry ----------------------------------------------
     # The three-module arm's terms as gdsmc wrote them before the N-module arm, kept as its
     # fast path: the general code's Jacobians cost 2-7x theirs at N = 3 (the forward solve of
-    # the step test 1.8x; benchmarks/n_modules.py), and they agree with it to 1e-13
+    # the step test 1.9x; benchmarks/n_modules.py), and they agree with it to 1e-12
     # (tests/test_n_modules.py).
 
     def _trig3(self, q: Float[Array, "6"]):
