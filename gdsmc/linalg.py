@@ -85,8 +85,8 @@ def _lapack_spd_solve(A, b):
 def _lapack_spd_solve_jvp(primals, tangents):
     # As for the unrolled solve: the tangents reuse the primal's factor. Batched over the
     # tangents (the Jacobian's jvp), the triangular solves take them as columns of one
-    # right-hand side, where differentiating the factorisation batched LAPACK calls
-    # (an N = 6 arm's closed-loop Jacobian: 162 -> see benchmarks/README.md).
+    # right-hand side, where differentiating the factorisation ran batched LAPACK calls
+    # (a 12 x 12 solve's Jacobian 162 -> 38 µs; benchmarks/README.md, n_modules).
     A, b = primals
     A_dot, b_dot = tangents
     factor = jax.scipy.linalg.cho_factor(A)
