@@ -240,8 +240,6 @@ def convergence(cfg: Config) -> dict:
 
 
 def run(cfg: Config) -> dict:
-    import optax
-
     import gdsmc
 
     timings, per_n = {}, {}
@@ -257,7 +255,7 @@ def run(cfg: Config) -> dict:
             smc,
             ref,
             cfg.t1,
-            optimizer=getattr(optax, tc.optimizer)(tc.learning_rate),
+            optimizer=tc.build(),
             steps=tc.steps,
             gradient=tc.gradient,
             progress=False,
