@@ -315,8 +315,8 @@ def results_markdown(cfg: Config, out: dict) -> str:
         lines.append(
             f"| {n} | {tip[0]:.5f} | {tip[1]:.5f} | {f[0]:.4g} | {f[1]:.4g} | {f[2]:.4g} |"
         )
-    to = ", ".join(f"{o:.2f}" for o in conv["tip_orders"])
-    fo = ", ".join(f"{o:.2f}" for o in conv["frequency_orders"])
+    to = ", ".join(f"{o:.2f}" for o in conv["tip_orders"]) or "— (needs three N)"
+    fo = ", ".join(f"{o:.2f}" for o in conv["frequency_orders"]) or "— (needs three N)"
     dt = ", ".join(f"{d:.2g}" for d in conv["tip_differences"])
     df = ", ".join(f"{d:.2g}" for d in conv["frequency_differences"])
     lines += [
