@@ -15,9 +15,6 @@ from typing import Annotated, Literal
 
 import tyro
 
-Six = tuple[float, float, float, float, float, float]
-Three = tuple[float, float, float]
-Pairs = tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
 
 
 Floats = tuple[float, ...]
@@ -96,8 +93,8 @@ class ArmConfig:
 class ReferenceConfig:
     """The step test: from the hanging equilibrium to equilibrium + amplitude at t = 0."""
 
-    amplitude: Six = (0.02, 0.02, 0.02, 0.2, 0.2, 0.2)
-    """step per coordinate (s1, s2, s3 [m], θ1, θ2, θ3 [rad])"""
+    amplitude: Floats = (0.02, 0.02, 0.02, 0.2, 0.2, 0.2)
+    """step per coordinate (s1..sN [m], θ1..θN [rad]; see per_coordinate for other N)"""
     t1: float = 10.0
     """horizon [s]"""
 
@@ -114,10 +111,10 @@ class ControllerConfig:
     module 3 drive through s3; K = 1 N m on the angles and 50 N on the lengths holds.
     """
 
-    lam: Six = (5.0, 5.0, 5.0, 5.0, 5.0, 5.0)
-    """sliding surface slope λ per coordinate [1/s]"""
-    K: Six = (50.0, 50.0, 50.0, 1.0, 1.0, 1.0)
-    """switching gain K per coordinate [N or N m]"""
+    lam: Floats = (5.0, 5.0, 5.0, 5.0, 5.0, 5.0)
+    """sliding surface slope λ per coordinate [1/s] (see per_coordinate for other N)"""
+    K: Floats = (50.0, 50.0, 50.0, 1.0, 1.0, 1.0)
+    """switching gain K per coordinate [N or N m] (see per_coordinate for other N)"""
     phi: float = 0.2
     """boundary layer width φ"""
     surface: Literal["pd", "pid"] = "pd"
@@ -205,10 +202,43 @@ class OutputConfig:
     """use JAX's persistent compilation cache (under the user's cache dir)"""
 
 
+def for_modules(cfg):
+    """`cfg` (with `arm`, `reference`, `controller` sections) with the per-coordinate
+    settings expanded to the arm's 2N coordinates (`per_coordinate`), after the arm's own
+    checks."""
+    cfg.arm.check()
+    n = cfg.arm.n_modules
+    ref = dataclasses.replace(
+        cfg.reference, amplitude=per_coordinate("reference.amplitude", cfg.reference.amplitude, n)
+    )
+    c = cfg.controller
+    ctrl = dataclasses.replace(
+        c, lam=per_coordinate("controller.lam", c.lam, n), K=per_coordinate("controller.K", c.K, n)
+    )
+    return dataclasses.replace(cfg, reference=ref, controller=ctrl)
+
+
 def check(condition: bool, field: str, value, rule: str):
     """Refuse a config value, naming the field, before anything compiles."""
     if not condition:
         raise ValueError(f"invalid config: {field} = {value!r}: {rule}")
+
+
+def per_coordinate(field: str, values, n_modules: int) -> tuple[float, ...]:
+    """A per-coordinate setting for the N-module arm's 2N coordinates (s1..sN, θ1..θN):
+    2N values as given; 2 values (one for the lengths, one for the angles) or 6 values
+    whose length half and angle half are each uniform (the 3-module defaults) repeated
+    for N modules. Anything else is refused, naming the field."""
+    values, n = tuple(float(v) for v in values), int(n_modules)
+    if len(values) == 2 * n:
+        return values
+    halves = (values[: len(values) // 2], values[len(values) // 2 :])
+    if len(values) in (2, 6) and all(len(set(h)) == 1 for h in halves):
+        return (halves[0][0],) * n + (halves[1][0],) * n
+    raise ValueError(
+        f"invalid config: {field} = {list(values)}: needs {2 * n} values for the {n}-module "
+        "arm (s1..sN, θ1..θN), or 2 (lengths, angles)"
+    )
 
 
 def finite_positive(field, values):

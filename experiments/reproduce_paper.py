@@ -71,12 +71,8 @@ def resolve(cfg: Config) -> Config:
             reference=dataclasses.replace(cfg.reference, t1=min(cfg.reference.t1, 3.0)),
             tuning=dataclasses.replace(cfg.tuning, steps=min(cfg.tuning.steps, 15)),
         )
-    a, c = cfg.arm, cfg.controller
-    for name in ("m", "k", "s0", "l"):
-        finite_positive(f"arm.{name}", getattr(a, name))
-    if a.I is not None:
-        finite_positive("arm.I", a.I)
-    check(all(x >= 0 for row in a.c for x in row), "arm.c", a.c, "must be >= 0")
+    cfg = common.for_modules(cfg)  # the arm's checks; λ, K, amplitude for its 2N coordinates
+    c = cfg.controller
     finite_positive("controller.lam", c.lam)
     finite_positive("controller.K", c.K)
     finite_positive("controller.phi", c.phi)
@@ -102,10 +98,7 @@ def run(cfg: Config) -> dict:
 
     timings = {}
     t = time.perf_counter()
-    a = cfg.arm
-    arm = gdsmc.ContinuumArm(
-        gdsmc.ArmParams(m=a.m, I=a.I, k=a.k, c=a.c, l=a.l, s0=a.s0, g=a.g), rotation=a.rotation
-    )
+    arm = cfg.arm.build()
     ref = gdsmc.default_step(arm, cfg.reference.amplitude)
     t1 = cfg.reference.t1
     c = cfg.controller
@@ -139,10 +132,7 @@ def run(cfg: Config) -> dict:
         model=arm,
         **sim,
     )
-    perturbed = gdsmc.ContinuumArm(
-        arm.params.perturbed(jax.random.key(cfg.uncertainty.seed), cfg.uncertainty.rel),
-        rotation=a.rotation,
-    )
+    perturbed = arm.perturbed(jax.random.key(cfg.uncertainty.seed), cfg.uncertainty.rel)
     setups = {
         "nominal": (arm, arm, None),
         "disturbed": (arm, arm, noise),

@@ -90,6 +90,7 @@ def resolve(cfg: Config) -> Config:
             sweep=dataclasses.replace(cfg.sweep, n=min(cfg.sweep.n, 24), chunk=8),
             robust=dataclasses.replace(cfg.robust, batch=min(cfg.robust.batch, 2)),
         )
+    cfg = common.for_modules(cfg)  # the arm's checks; λ, K, amplitude for its 2N coordinates
     finite_positive("controller.lam", cfg.controller.lam)
     finite_positive("controller.K", cfg.controller.K)
     finite_positive("controller.phi", cfg.controller.phi)
@@ -128,10 +129,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     import gdsmc
 
-    a, c, t1 = cfg.arm, cfg.controller, cfg.reference.t1
-    arm = gdsmc.ContinuumArm(
-        gdsmc.ArmParams(m=a.m, I=a.I, k=a.k, c=a.c, l=a.l, s0=a.s0, g=a.g), rotation=a.rotation
-    )
+    c, t1 = cfg.controller, cfg.reference.t1
+    arm = cfg.arm.build()
     ref = gdsmc.default_step(arm, cfg.reference.amplitude)
     smc = gdsmc.SlidingModeController(
         jnp.asarray(c.lam), jnp.asarray(c.K), c.phi, surface=c.surface, switching=c.switching
