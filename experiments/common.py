@@ -15,8 +15,6 @@ from typing import Annotated, Literal
 
 import tyro
 
-
-
 Floats = tuple[float, ...]
 PairsN = tuple[tuple[float, float], ...]
 
