@@ -1,5 +1,6 @@
 """Small dense linear algebra that XLA's CPU backend runs well: a fusable
-matrix-vector product and an unrolled SPD solve with a factor-reusing derivative.
+matrix-vector product, an unrolled SPD solve with a factor-reusing derivative, and an
+inverse that never makes a batched LAPACK call.
 
 A 6-DOF model's matrices are a few dozen numbers. At that size XLA's CPU runtime costs
 more than the arithmetic: every dot and LAPACK call is a kernel of its own, with fixed
@@ -15,6 +16,7 @@ import operator
 
 import jax
 import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
 from jaxtyping import Array, Float
 
 # Up to this many coordinates the SPD solve is an unrolled Cholesky: on a CPU, for a 6x6
@@ -81,3 +83,50 @@ def spd_solve(A: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n
     if A.shape[0] > _UNROLL_MAX:
         return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A), b)
     return _unrolled_spd_solve(A, b)
+
+
+def gauss_jordan_inv(A: Float[Array, "n n"]) -> Float[Array, "n n"]:
+    """A⁻¹ by Gauss-Jordan elimination with partial pivoting: pure XLA, no LAPACK call.
+
+    A `fori_loop` over the n columns, each an argmax, two row gathers and elementwise
+    updates of [A | I] (unrolled, the same code compiled 7x longer and ran no faster
+    batched). Nothing is a reduction whose rounding could depend on a batch size. Not
+    differentiable (the pivot choice): `inv` below is what callers use."""
+    n = A.shape[-1]
+    M = jnp.concatenate([A, jnp.eye(n, dtype=A.dtype)], axis=-1)  # [A | I] -> [I | A⁻¹]
+    rows = jnp.arange(n)
+
+    def column(k, M):
+        below = jnp.where(rows >= k, jnp.abs(jax.lax.dynamic_index_in_dim(M, k, 1, False)), -1)
+        p = jnp.argmax(below)  # the largest pivot in column k, on or below row k
+        pivot = jax.lax.dynamic_index_in_dim(M, p, 0, False)
+        M = jnp.where((rows == p)[:, None], jax.lax.dynamic_index_in_dim(M, k, 0, False), M)
+        r = pivot / jax.lax.dynamic_index_in_dim(pivot, k, 0, False)
+        factor = jnp.where(rows == k, 0, jax.lax.dynamic_index_in_dim(M, k, 1, False))
+        M = M - factor[:, None] * r[None]
+        return jnp.where((rows == k)[:, None], r[None], M)  # row k <- the scaled pivot row
+
+    return jax.lax.fori_loop(0, n, column, M)[:, n:]
+
+
+@custom_vmap
+def inv(A: Float[Array, "n n"]) -> Float[Array, "n n"]:
+    """A⁻¹ for a small dense A: LAPACK (`jnp.linalg.inv`) for one matrix, the pure-XLA
+    `gauss_jordan_inv` under `vmap`.
+
+    Batched, `jnp.linalg.inv` is jaxlib's batched LU, which splits its batch over XLA's
+    CPU thread pool and waits for it from inside a pool thread: two such programs side
+    by side can hold every pool thread waiting for work no thread is left to run (two
+    128-sample sweep chunks of Rodas5P solves deadlocked so on 2 cores). One matrix's LU
+    runs inline, and is 2.5x faster than the elimination loop at 18 x 18; batched, the
+    loop is as fast as the batched LU (`benchmarks/README.md`). Callers treat the result
+    as a constant to AD (`stop_gradient` on A): its derivative is not defined here."""
+    return jnp.linalg.inv(A)
+
+
+@inv.def_vmap
+def _inv_vmap(axis_size, in_batched, A):
+    del axis_size
+    if not in_batched[0]:
+        return inv(A), False
+    return jax.vmap(gauss_jordan_inv)(A), True

@@ -32,7 +32,7 @@ import jax.tree_util as jtu
 import numpy as np
 from diffrax import AbstractLocalInterpolation
 
-from .linalg import matvec
+from .linalg import inv, matvec
 
 try:  # JAX's dead-code elimination (internal; used only to skip zero Jacobian columns)
     from jax._src.interpreters.partial_eval import dce_jaxpr as _dce_jaxpr
@@ -207,7 +207,7 @@ def _linear_solve(W):
     W⁻¹ is a constant to AD: `custom_linear_solve` differentiates through W's
     matvec (the tangent is one more solve). Differentiating the factorisation instead
     (JAX's JVP of `lu_factor`) was ~300x a step (16 ms for 6 tangents of an 18 x 18 W)."""
-    Winv = jnp.linalg.inv(jax.lax.stop_gradient(W))
+    Winv = inv(jax.lax.stop_gradient(W))
 
     def solve(b):
         return jax.lax.custom_linear_solve(

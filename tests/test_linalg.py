@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gdsmc.linalg import matvec, spd_solve
+from gdsmc.linalg import gauss_jordan_inv, inv, matvec, spd_solve
 
 
 def _spd(n, seed):
@@ -79,3 +79,66 @@ def test_spd_solve_and_its_derivatives(n):
         2 * eps
     )
     np.testing.assert_allclose(t_ours, fd, rtol=1e-7)
+
+
+def _needs_pivoting(n, seed):
+    """n x n matrices whose leading entry is 0 (elimination without row swaps divides by
+    it), some ill-scaled, and a permutation: what partial pivoting is for."""
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((5, n, n))
+    A[:, 0, 0] = 0.0
+    A[1] *= np.logspace(-6, 6, n)[:, None]  # rows 12 orders of magnitude apart
+    A[2] = np.eye(n)[rng.permutation(n)]
+    A[3, :, 0] *= 1e-12  # a tiny first column: every first pivot is small
+    return A
+
+
+def test_gauss_jordan_inverse_against_numpy():
+    A = _needs_pivoting(18, 0)
+    got = np.asarray(jax.jit(jax.vmap(gauss_jordan_inv))(jnp.asarray(A)))
+    for Ai, Xi in zip(A, got, strict=True):
+        # backward stable, as LAPACK's: residual and error within a few ulps times the
+        # condition number (up to ~1e12 here)
+        cond, ref = np.linalg.cond(Ai), np.linalg.inv(Ai)
+        assert np.linalg.norm(Xi @ Ai - np.eye(18)) < 1e-14 * cond
+        assert np.linalg.norm(Xi - ref) < 1e-14 * cond * np.linalg.norm(ref)
+
+
+def test_inv_never_lowers_a_batched_lapack_call():
+    """One matrix: LAPACK (inline, and what the unbatched solver used before); under vmap,
+    nested vmaps and vmap of a jvp, the Gauss-Jordan loop: no LAPACK custom call at all in
+    the lowered program (the batched LU is what deadlocked side-by-side programs)."""
+    A = jnp.asarray(_needs_pivoting(6, 1))
+    single = jax.jit(inv).lower(A[0]).as_text()
+    assert "lapack" in single
+    np.testing.assert_allclose(inv(A[0]), np.linalg.inv(A[0]), rtol=1e-12)
+
+    def through_stop_gradient(s, M):  # how rosenbrock calls it: a constant to AD
+        return jnp.sum(inv(jax.lax.stop_gradient(M + s * jnp.eye(6))) * s)
+
+    programs = {
+        "vmap": (jax.vmap(inv), (A,)),
+        "vmap of vmap": (jax.vmap(jax.vmap(inv)), (jnp.stack([A, A[::-1]]),)),
+        "vmap of jvp": (
+            jax.vmap(lambda s, M: jax.jvp(lambda s: through_stop_gradient(s, M), (s,), (1.0,))),
+            (jnp.arange(5.0), A),
+        ),
+    }
+    for name, (fn, args) in programs.items():
+        assert "lapack" not in jax.jit(fn).lower(*args).as_text(), name
+    np.testing.assert_allclose(programs["vmap"][0](A), np.linalg.inv(A), rtol=1e-10)
+    both = programs["vmap of vmap"][0](*programs["vmap of vmap"][1])
+    np.testing.assert_allclose(both[1], np.linalg.inv(A[::-1]), rtol=1e-10)
+    # the derivative through a stop_gradient is the product rule's other term only
+    _, tangent = programs["vmap of jvp"][0](*programs["vmap of jvp"][1])
+    ref = [np.linalg.inv(A[i] + i * np.eye(6)).sum() for i in range(5)]
+    np.testing.assert_allclose(tangent, ref, rtol=1e-10)
+
+
+def test_batched_inverse_rounding_does_not_depend_on_the_batch():
+    """Bit for bit the same inverses in batches of any size (a sweep's chunks)."""
+    A = jnp.asarray(np.eye(18) + 0.3 * np.random.default_rng(3).standard_normal((16, 18, 18)))
+    f = jax.jit(jax.vmap(inv))
+    full = f(A)
+    for b in (2, 3, 7):
+        np.testing.assert_array_equal(f(A[:b]), full[:b], err_msg=f"batch {b}")
