@@ -80,15 +80,7 @@ def tune_gradient(arm, ref, ctrl, t1=T1, workers=None, mode=None):
 
 
 def tune_layout(mode, workers):
-    """How `tune` has run its `mode` gradients in this process, in words: in `workers`
-    groups side by side, or, if `gdsmc.parallel.blocks_the_pool` said no for any of them
-    (batched LAPACK calls), FD's points in one program and forward mode's groups one
-    after another (the rule of `tune._evaluate`)."""
-    import importlib
-
-    tune = importlib.import_module("gdsmc.tune")
-    fn = tune._costs if mode == "fd" else tune._tangents
-    blocked = any(b for key, b in tune._BLOCKS.items() if key[0] is fn)
-    if not blocked:
-        return f"in {workers} group(s) side by side"
-    return "in one program" if mode == "fd" else f"in {workers} group(s) one after another"
+    """How `tune` runs its `mode` gradients, in words: in `workers` groups side by side
+    (`tune._evaluate`; every program may, now that none makes a batched LAPACK call)."""
+    del mode
+    return f"in {workers} group(s) side by side"

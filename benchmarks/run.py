@@ -279,8 +279,8 @@ def main(argv=None):
             s_fd,
             12,
             f"tune(gradient='fd'): central differences, 25 solves vmapped, "
-            f"{tune_layout('fd', workers)} (compile {c_fd:.0f} s; batched LAPACK calls run "
-            "one program at a time, gdsmc.parallel); approximate, where autodiff is exact",
+            f"{tune_layout('fd', workers)} (compile {c_fd:.0f} s); approximate, where autodiff "
+            "is exact",
         )
     )
     lsoda = next(r for r in records if r["name"] == "forward" and r["baseline"] == "scipy-LSODA")

@@ -7,15 +7,20 @@ one (`taskset -c 0`), and a 12-tangent forward-mode gradient 1.4x slower. Indepe
 programs dispatched side by side from host threads each keep a core busy with whole
 kernels instead: two sweep chunks at once ran 3.7x faster than one after the other, two
 6-tangent halves of a gradient 2x faster than the 12 tangents in one program
-(`benchmarks/`). `sweep` splits its samples this way, `tune` its gradient's tangents,
-except for programs that `blocks_the_pool` (batched LAPACK calls: these run one at a time).
+(`benchmarks/`). `sweep` splits its samples this way, `tune` its gradient's tangents or
+finite-difference points.
+
+Programs side by side share XLA's CPU thread pool. A kernel that hands work to that pool
+and waits for it from inside a pool thread can deadlock two such programs: jaxlib's
+batched LAPACK calls did (two noise-free sweep chunks, each with the batched LU of
+`vmap(jnp.linalg.inv)`). gdsmc makes no batched LAPACK call (`linalg.inv`);
+`tests/test_parallel.py` runs two such chunks side by side under a timeout.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import os
-import re
 from collections.abc import Callable, Iterable, Iterator
 
 import jax
@@ -37,19 +42,6 @@ def check_workers(where: str, workers) -> int:
     if isinstance(workers, bool) or int(workers) != workers or int(workers) < 1:
         raise ValueError(f"{where}: workers must be an integer >= 1, got {workers!r}")
     return int(workers)
-
-
-_BATCHED = re.compile(r"\[\d+,\d+,\d+|tensor<\d+x\d+x\d+x")
-
-
-def blocks_the_pool(program_text: str) -> bool:
-    """True when a program (its HLO or StableHLO text) calls one of jaxlib's LAPACK
-    kernels on a batch of matrices. Those kernels split the batch over XLA's CPU thread
-    pool and wait for it from inside a pool thread, so two such programs side by side can
-    hold every pool thread waiting for work that no thread is left to run: two 128-sample
-    sweep chunks of Rodas5P solves (batched LU, `lapack_dgetrf_ffi`) deadlocked this way
-    on 2 cores. Such programs run one at a time; an unbatched LU runs inline and is safe."""
-    return any("lapack" in line and _BATCHED.search(line) for line in program_text.splitlines())
 
 
 def thread_map(fn: Callable, items: Iterable, workers: int) -> Iterator:

@@ -34,7 +34,7 @@ from . import metrics as metrics_lib
 from .controllers import AbstractController
 from .cost import TrackingCost
 from .dynamics import ContinuumArm, Plant
-from .parallel import blocks_the_pool, check_workers, default_workers, thread_map
+from .parallel import check_workers, default_workers, thread_map
 from .references import AbstractReference
 from .simulate import relative_noise_std, sample_condition, simulate
 
@@ -186,8 +186,7 @@ def sweep(
       count (at least 1); on accelerators, and with several processes, 1. XLA's CPU
       runtime spreads the small kernels of one chunk across its threads at a loss; whole
       chunks side by side keep every core busy instead (`gdsmc.parallel`). Memory is
-      `workers` chunks'. A chunk program with batched LAPACK calls (the noise-free
-      default `Rodas5P`'s LU) runs one chunk at a time: side by side those deadlock.
+      `workers` chunks'.
     - `distributed`: call `jax.distributed.initialize()` first (multi-host).
     - `progress`: True for a tqdm bar per chunk, or a callable `(done, n)`.
     - extra keywords go to `simulate` (`solver`, `rtol`, `ts`, ...): the default solver is
@@ -268,8 +267,6 @@ def sweep(
     # compiled program is what they call (through the jitted function, a sweep's first
     # chunks were seen to run one at a time)
     compiled = _run_chunk.lower(sampler, indices(0), mesh).compile()
-    if workers > 1 and blocks_the_pool(compiled.compiled.as_text()):  # Rodas5P's batched LU
-        workers = 1
     parts, oks = [], []
     for values, ok in thread_map(run, range(0, n, chunk), workers):
         parts.append(values)

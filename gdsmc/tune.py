@@ -30,7 +30,7 @@ from jaxtyping import PRNGKeyArray
 from .controllers import AbstractController
 from .cost import TrackingCost
 from .dynamics import ContinuumArm, Plant
-from .parallel import blocks_the_pool, check_workers, default_workers, thread_map
+from .parallel import check_workers, default_workers, thread_map
 from .references import AbstractReference
 from .simulate import relative_noise_std, sample_condition, simulate
 
@@ -435,21 +435,6 @@ def _unflatten(theta, flat):
     )
 
 
-_BLOCKS: dict = {}  # (program, argument structure and shapes) -> blocks_the_pool
-
-
-def _side_by_side(fn, *args) -> bool:
-    """Whether `fn`'s program on `args` may run side by side with another
-    (`parallel.blocks_the_pool`: not with batched LAPACK calls, such as FD's or robust
-    tuning's vmapped Rodas5P solves: FD then runs its points in one program, forward
-    mode its tangent groups one after another), checked once a structure."""
-    leaves, tree = jax.tree.flatten(args)
-    key = (fn, tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves))
-    if key not in _BLOCKS:
-        _BLOCKS[key] = blocks_the_pool(fn.lower(*args).as_text())
-    return not _BLOCKS[key]
-
-
 def _evaluate(objective: _Objective, theta, k, workers: int = 1):
     """(cost, gradient in log-gains, ok) by the objective's gradient mode. Forward mode
     splits its tangents, and finite differences their points, into `workers` groups
@@ -462,17 +447,13 @@ def _evaluate(objective: _Objective, theta, k, workers: int = 1):
         c, g, ok = _reverse(objective, theta, k)
     elif objective.mode == "forward":
         groups = _groups(np.eye(P, dtype=flat.dtype), min(workers, P))
-        at_once = workers if _side_by_side(_tangents, objective, theta, k, groups[0]) else 1
-        outs = list(thread_map(lambda V: _tangents(objective, theta, k, V), groups, at_once))
+        outs = list(thread_map(lambda V: _tangents(objective, theta, k, V), groups, workers))
         c, ok = outs[0][0], all(bool(o[1]) for o in outs)
         g = np.concatenate([np.asarray(o[2]) for o in outs])[:P]
     else:
         h = objective.fd_step * np.eye(P, dtype=flat.dtype)
         points = np.concatenate([flat[None], flat[None] + h, flat[None] - h])
-        # checked on all the points in one program, which is what runs if the groups may
-        # not run side by side (one vmapped program is faster than its groups in turn)
-        whole = _side_by_side(_costs, objective, theta, points, k)
-        groups = _groups(points, min(workers, len(points)) if whole else 1)
+        groups = _groups(points, min(workers, len(points)))
         outs = list(thread_map(lambda X: _costs(objective, theta, X, k), groups, workers))
         cs = np.concatenate([np.asarray(o[0]) for o in outs])[: len(points)]
         ok = bool(np.all(np.concatenate([np.asarray(o[1]) for o in outs])[: len(points)]))

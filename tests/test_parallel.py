@@ -1,25 +1,50 @@
-"""gdsmc.parallel: which programs may run side by side, and the ordered thread map."""
+"""gdsmc.parallel: programs side by side finish, the ordered thread map, the default workers."""
 
 import os
+import subprocess
+import sys
 import threading
 
 import jax
-import jax.numpy as jnp
 import pytest
 
 from gdsmc import parallel
 
+# Two 128-sample chunks of noise-free (Rodas5P) solves, side by side from two threads: with
+# the batched LU that `vmap(jnp.linalg.inv)` makes, this hung jaxlib on 2 cores (both pool
+# threads waiting inside the LAPACK kernel); checked to hang with that inverse put back.
+SIDE_BY_SIDE = """
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+import numpy as np
+import gdsmc
 
-def test_batched_lapack_blocks_the_pool_and_the_rest_does_not():
-    """A batched LU (what vmap makes of Rodas5P's inverse) is flagged, in both the
-    StableHLO and the compiled HLO text; an unbatched one and plain arithmetic are not."""
-    batched = jax.jit(jax.vmap(jnp.linalg.inv)).lower(jnp.eye(3)[None].repeat(4, 0))
-    assert parallel.blocks_the_pool(batched.as_text())
-    assert parallel.blocks_the_pool(batched.compile().as_text())
-    single = jax.jit(jnp.linalg.inv).lower(jnp.eye(3))
-    assert not parallel.blocks_the_pool(single.compile().as_text())
-    plain = jax.jit(lambda x: jnp.sin(x) @ x).lower(jnp.ones((4, 3, 3)))
-    assert not parallel.blocks_the_pool(plain.compile().as_text())
+arm = gdsmc.ContinuumArm()
+ref = gdsmc.default_step(arm)
+ctrl = gdsmc.SlidingModeController(5.0, jnp.array([50.0, 50, 50, 1, 1, 1]), 0.2)
+kw = dict(n=256, chunk=128, key=jax.random.key(0), uncertainty=0.2, ts=np.linspace(0, 0.3, 4))
+two = gdsmc.sweep(arm, ctrl, ref, 0.3, workers=2, **kw)
+assert two.n_failed == 0, two.n_failed
+print("finished", float(np.max(two.metrics["rms_error"])))
+"""
+
+
+def test_noise_free_chunks_side_by_side_finish():
+    """Fails, rather than hangs, if two noise-free sweep chunks side by side deadlock."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", SIDE_BY_SIDE],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=env,
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail("two noise-free sweep chunks side by side did not finish in 300 s")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "finished" in done.stdout
 
 
 def test_thread_map_keeps_the_order_and_uses_threads():

@@ -42,7 +42,7 @@ def run(chunk, workers=2, progress=False):
 
 @pytest.fixture(scope="module")
 def result():
-    return run(chunk=4)  # two chunks (noise-free: one after the other, see below)
+    return run(chunk=4)  # two chunks, side by side
 
 
 @pytest.fixture
@@ -72,11 +72,15 @@ def test_workers_change_nothing(chunks_at_once):
         np.testing.assert_array_equal(one.metrics[name], values, err_msg=name)
 
 
-def test_noise_free_chunks_run_one_at_a_time(chunks_at_once):
-    """Rodas5P's LU is batched over a chunk: two such chunks side by side can deadlock
-    jaxlib's LAPACK kernels on XLA's thread pool (`gdsmc.parallel.blocks_the_pool`)."""
-    run(chunk=4, workers=2)
-    assert chunks_at_once == [1]
+def test_noise_free_chunks_run_side_by_side(chunks_at_once, result):
+    """Rodas5P's chunks run side by side too (no batched LAPACK call: `linalg.inv`), and
+    give bit for bit what one chunk after another gives."""
+    two = run(chunk=4, workers=2)
+    one = run(chunk=4, workers=1)
+    assert chunks_at_once == [2, 1]
+    np.testing.assert_array_equal(one.ok, two.ok)
+    for name, values in two.metrics.items():
+        np.testing.assert_array_equal(one.metrics[name], values, err_msg=name)
 
 
 def test_progress_counts_the_chunks_in_order():

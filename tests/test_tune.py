@@ -336,15 +336,15 @@ def groups_at_once(monkeypatch):
     return seen
 
 
-def test_tangent_groups_side_by_side_fd_points_in_one_program(groups_at_once):
-    """The default gradient's two tangent groups run side by side (one solve each, its LU
-    unbatched); FD's vmapped solves have a batched LU (`parallel.blocks_the_pool`), so its
-    25 points run as one program. One call per evaluation: the start and two steps."""
+def test_tangent_groups_and_fd_points_side_by_side(groups_at_once):
+    """The default gradient's two tangent groups run side by side, and so do FD's points in
+    two groups (its vmapped solves make no batched LAPACK call: `linalg.inv`). One call
+    per evaluation: the start and two steps."""
     two_steps()
     assert groups_at_once == [(2, 2)] * 3
     groups_at_once.clear()
     two_steps(gradient="fd")
-    assert groups_at_once == [(1, 2)] * 3
+    assert groups_at_once == [(2, 2)] * 3
 
 
 def test_checkpoints_resume_exactly(tuned):
