@@ -31,13 +31,9 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 from diffrax import AbstractLocalInterpolation
+from jax.extend.core import Literal
 
 from .linalg import inv, matvec
-
-try:  # JAX's dead-code elimination (internal; used only to skip zero Jacobian columns)
-    from jax._src.interpreters.partial_eval import dce_jaxpr as _dce_jaxpr
-except ImportError:  # pragma: no cover
-    _dce_jaxpr = None
 
 
 class RosenbrockTableau(eqx.Module):
@@ -220,30 +216,60 @@ def _linear_solve(W):
     return solve
 
 
+# Calls whose inner jaxpr takes the equation's inputs and gives its outputs one for one,
+# and whose value is that jaxpr's (a nested jit): the liveness pass looks inside them. Any
+# other equation with a sub-jaxpr (loops, conds, custom derivatives: a custom_jvp rule may
+# read what its primal does not) counts as reading all of its inputs.
+_TRANSPARENT = frozenset({"pjit", "jit", "closed_call", "core_call"})
+
+
+def _live_inputs(jaxpr, live_out) -> list[bool]:
+    """Which of `jaxpr.invars` the outputs flagged in `live_out` depend on: one backward
+    pass over the equations (public jaxpr attributes only), through nested jits."""
+    live = {v for v, keep in zip(jaxpr.outvars, live_out, strict=True) if keep}
+    live.discard(None)
+    live = {v for v in live if not isinstance(v, Literal)}
+    for eqn in reversed(jaxpr.eqns):
+        wanted = [not isinstance(v, Literal) and v in live for v in eqn.outvars]
+        if not any(wanted) and not eqn.effects:
+            continue
+        inner = eqn.params.get("jaxpr")
+        inner = getattr(inner, "jaxpr", inner)
+        if (
+            eqn.primitive.name in _TRANSPARENT
+            and inner is not None
+            and len(inner.invars) == len(eqn.invars)
+            and len(inner.outvars) == len(eqn.outvars)
+        ):
+            reads = _live_inputs(inner, wanted)
+        else:
+            reads = [True] * len(eqn.invars)
+        live.update(
+            v for v, r in zip(eqn.invars, reads, strict=True) if r and not isinstance(v, Literal)
+        )
+    return [v in live for v in jaxpr.invars]
+
+
 def _read_components(terms, t0, y0, args) -> np.ndarray:
-    """(n,) bool: which components of the flattened state the vector field reads, by
-    JAX's dead-code elimination of its jaxpr at trace time (all of them on a JAX whose
-    internal `dce_jaxpr` is missing or has changed: slower, never wrong). A state it
-    ignores, such as the integral of the error under a PD sliding surface, has a zero
-    column in J: leaving it out of the Jacobian's jvp saves its share of every step's
-    linearisation, and of each second derivative that forward mode then takes through it
-    (6 of the default loop's 19 tangents: a forward solve 6.5 -> 5.4 ms and a gradient
-    31 -> 28 ms, benchmarks/README.md)."""
+    """(n,) bool: which components of the flattened state the vector field reads, by a
+    liveness pass over its jaxpr at trace time (`_live_inputs`; all of them if that
+    fails: slower, never wrong). A state it ignores, such as the integral of the error
+    under a PD sliding surface, has a zero column in J: leaving it out of the Jacobian's
+    jvp saves its share of every step's linearisation, and of each second derivative that
+    forward mode then takes through it (6 of the default loop's 19 tangents: a forward
+    solve 6.5 -> 5.4 ms and a gradient 31 -> 28 ms, benchmarks/README.md)."""
     leaves, treedef = jtu.tree_flatten(y0)
     sizes = [np.size(x) for x in leaves]
-    if _dce_jaxpr is None:
-        return np.ones(sum(sizes), bool)
 
     def vf(*y):
         return terms.vf(t0, jtu.tree_unflatten(treedef, y), args)
 
-    closed = jax.make_jaxpr(vf)(*leaves)
     try:
-        _, read = _dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars))
-        read = np.asarray(read, bool)
+        jaxpr = jax.make_jaxpr(vf)(*leaves).jaxpr
+        read = np.asarray(_live_inputs(jaxpr, [True] * len(jaxpr.outvars)), bool)
         if read.shape != (len(leaves),):
-            raise ValueError(f"dce_jaxpr: {read.shape} inputs for {len(leaves)}")
-    except Exception:  # an internal that changed: every component read is always right
+            raise ValueError(f"liveness: {read.shape} inputs for {len(leaves)}")
+    except Exception:  # a jaxpr this pass does not know: every component read is right
         read = np.ones(len(leaves), bool)
     return np.repeat(read, sizes)
 

@@ -142,16 +142,25 @@ def test_unread_components_are_found():
 
 
 def test_unread_components_fall_back_to_all(monkeypatch):
-    """Where JAX's internal dead-code elimination is missing or fails, every component
-    counts as read (slower, never wrong)."""
+    """Where the liveness pass fails or returns the wrong shape, every component counts as
+    read (slower, never wrong); a leaf read only inside a loop or a custom derivative
+    counts as read (the pass does not look inside those)."""
     import gdsmc.rosenbrock as rb
 
-    def broken(*args, **kwargs):
-        raise TypeError("changed signature")
-
     y0 = (jnp.zeros(2), jnp.ones(2), jnp.ones(2))
-    for dce in (None, broken):
-        monkeypatch.setattr(rb, "_dce_jaxpr", dce)
+
+    def inside_a_loop(t, y, args):
+        c, a, b = y
+        return a, jax.lax.fori_loop(0, 2, lambda i, x: x + 0 * c, -(a**2)), a * b
+
+    read = rb._read_components(diffrax.ODETerm(inside_a_loop), jnp.array(0.0), y0, None)
+    assert read.all()
+
+    def broken(*args, **kwargs):
+        raise TypeError("a jaxpr it does not know")
+
+    for live in (broken, lambda jaxpr, out: [True]):
+        monkeypatch.setattr(rb, "_live_inputs", live)
         read = rb._read_components(diffrax.ODETerm(_partly_read), jnp.array(0.0), y0, None)
         assert read.all()
 
