@@ -31,7 +31,11 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 from diffrax import AbstractLocalInterpolation
-from jax.extend.core import Literal
+
+try:
+    from jax.extend.core import Literal
+except ImportError:  # pragma: no cover (older JAX: the same class, public in jax.core)
+    from jax.core import Literal
 
 from .linalg import inv, matvec
 
