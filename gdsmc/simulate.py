@@ -10,6 +10,7 @@ input disturbance d(t) on the generalized forces and optional measurement noise 
 
 from __future__ import annotations
 
+import warnings
 from typing import ClassVar
 
 import diffrax
@@ -286,6 +287,37 @@ def default_solver(noisy: bool = False) -> diffrax.AbstractSolver:
     return diffrax.Tsit5() if noisy else Rodas5P()
 
 
+# An adaptive solve needs a tolerance this many times the state's unit roundoff: below it
+# rounding, not truncation, decides the error estimate and the steps shrink to nothing.
+# float32, 3 s step test (Rodas5P, atol = rtol / 100): rtol 1e-6 (8 eps) took 5,213
+# steps, 3e-6 (25 eps) 188, 1e-5 108 (benchmarks/README.md).
+RESOLUTION_FACTOR = 20
+_warned_precision: set = set()
+
+
+def check_precision(dtype, rtol, atol, scale=1.0) -> bool:
+    """Warn (once per dtype and tolerances, a `UserWarning`) and return False when an
+    adaptive solve in `dtype` cannot meet `rtol` and `atol` for a state of magnitude
+    `scale`: when atol / scale + rtol < `RESOLUTION_FACTOR` × the dtype's eps (float32:
+    2.4e-6 at the default atol; float64: 4.4e-15)."""
+    eps = float(jnp.finfo(dtype).eps)
+    reachable = float(atol) / max(float(scale), 1e-30) + float(rtol) >= RESOLUTION_FACTOR * eps
+    key = (jnp.dtype(dtype).name, float(rtol), float(atol))
+    if not reachable and key not in _warned_precision:
+        _warned_precision.add(key)
+        floor = RESOLUTION_FACTOR * eps
+        warnings.warn(
+            f"simulate: rtol={rtol:g}, atol={atol:g} are below what a {key[0]} state can "
+            f"resolve (eps {eps:.1e}; an adaptive solve needs rtol >= {floor:.1e}): its "
+            "steps shrink until rounding stops dominating (the float32 step test at rtol "
+            "1e-6 took 5,213 steps instead of 188). Turn on float64 "
+            f"(jax.config.update('jax_enable_x64', True)) or pass rtol >= {floor:.1e}.",
+            UserWarning,
+            stacklevel=3,
+        )
+    return reachable
+
+
 def simulate(
     plant: Plant,
     controller: AbstractController,
@@ -324,6 +356,9 @@ def simulate(
       `atol`, and steps clipped to land on the disturbance's and reference's jump times)
       or `FixedStep(dt)`. Default `default_solver(noisy)`: `Rodas5P`, or `Tsit5` when
       a disturbance or measurement noise is present.
+    - `rtol`, `atol`: the adaptive solver's tolerances. In float32 (JAX's default) the
+      defaults are below what the state resolves: `simulate` warns once
+      (`check_precision`; use rtol >= 2.4e-6, or float64).
     - `max_steps`: the adaptive solver's step budget.
     - `divergence`: the run is stopped, and fails, when |q| or |q̇| exceeds this. It is
       also stopped, and fails, when the plant defines `admissible(q, q̇)` and it turns
@@ -371,6 +406,8 @@ def simulate(
     if not is_traced(q0) and not np.all(np.isfinite(np.asarray(q0))):
         raise ValueError(f"simulate: q0 must be finite, got {np.asarray(q0).tolist()}")
     dtype = q0.dtype
+    if not isinstance(solver, FixedStep) and not any(map(is_traced, (rtol, atol, q0))):
+        check_precision(dtype, rtol, atol, float(np.max(np.abs(np.asarray(q0)), initial=1.0)))
     ts = jnp.asarray(ts, dtype=dtype)
     y0 = (q0, jnp.zeros_like(q0), jnp.zeros_like(q0))
     loop = ClosedLoop(plant, controller, reference, model, disturbance, measurement)
