@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import time
 
 import numpy as np
 from problem import T1, step_test
-from records import record
+from records import record, save
 
 
 def _median_time(fn, repeats):
@@ -127,29 +126,25 @@ def run(n: int, t1: float, rounds: int) -> list[dict]:
             128,
             "128 18x18 inverses in a loop, per matrix: Gauss-Jordan vs batched LU",
         ),
-        record(
-            "inverse",
-            med["xla-1", "solve"],
-            "jnp.linalg.inv",
-            med["lapack", "solve"],
-            1,
-            "10 s step test, one Rodas5P solve (both LAPACK)",
-        ),
-        record(
-            "inverse",
-            med["xla-1", "sweep"] / n,
-            "jnp.linalg.inv",
-            med["lapack", "sweep"] / n,
-            n,
-            "sweep per sample, 1 worker each; " + notes,
-        ),
-        record(
-            "inverse",
-            med["xla-2", "sweep"] / n,
-            "jnp.linalg.inv",
-            med["lapack", "sweep"] / n,
-            n,
-            "sweep per sample, 2 workers (batched LU: 1, it deadlocks); " + notes,
+        *(
+            record(
+                "inverse",
+                med[name, what] / per,
+                "jnp.linalg.inv",
+                med["lapack", what] / per,
+                per,
+                note,
+            )
+            for name, what, per, note in (
+                ("xla-1", "solve", 1, "10 s step test, one Rodas5P solve (both LAPACK)"),
+                ("xla-1", "sweep", n, "sweep per sample, 1 worker each; " + notes),
+                (
+                    "xla-2",
+                    "sweep",
+                    n,
+                    "sweep per sample, 2 workers (batched LU: 1, it deadlocks); " + notes,
+                ),
+            )
         ),
     ]
 
@@ -167,9 +162,7 @@ def main(argv=None) -> list[dict]:
             f"{r['baseline']} {r['baseline_s']:.3e} s, gdsmc {r['gdsmc_s']:.3e} s, "
             f"ratio {r['ratio']:.2f}, n={r['n']}: {r['notes']}"
         )
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(recs, f, indent=1)
+    save(args.json, recs)
     return recs
 
 

@@ -12,12 +12,11 @@ relative difference from a tight reference (Tsit5, rtol 1e-10, atol 1e-12).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import numpy as np
 from problem import LAM, PHI, T1, K, step_test
-from records import record
+from records import record, save
 
 METRICS = ("rms_error", "overshoot_pct", "control_rms")
 
@@ -109,9 +108,7 @@ def main(argv=None) -> list[dict]:
             f"{steps:7d} steps  max rel diff {diff:.1e}",
             flush=True,
         )
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(recs, f, indent=1)
+    save(args.json, recs)
     return recs
 
 

@@ -12,3 +12,12 @@ def record(name, gdsmc_s, baseline, baseline_s, n=1, notes=""):
         "n": n,
         "notes": notes,
     }
+
+
+def save(path, records):
+    """Write `records` as JSON to `path` (nothing if `path` is None)."""
+    import json
+
+    if path:
+        with open(path, "w") as f:
+            json.dump(records, f, indent=1)
