@@ -89,9 +89,9 @@ def gauss_jordan_inv(A: Float[Array, "n n"]) -> Float[Array, "n n"]:
     """A⁻¹ by Gauss-Jordan elimination with partial pivoting: pure XLA, no LAPACK call.
 
     A `fori_loop` over the n columns, each an argmax, two row gathers and elementwise
-    updates of [A | I] (unrolled, the same code compiled 7x longer and ran no faster
-    batched). Nothing is a reduction whose rounding could depend on a batch size. Not
-    differentiable (the pivot choice): `inv` below is what callers use."""
+    updates of [A | I] (unrolled, the same code compiled 8-12x longer, 6-11 s, for a
+    batched run ~20% faster). Nothing is a reduction whose rounding could depend on a
+    batch size. Not differentiable (the pivot choice): `inv` below is what callers use."""
     n = A.shape[-1]
     M = jnp.concatenate([A, jnp.eye(n, dtype=A.dtype)], axis=-1)  # [A | I] -> [I | A⁻¹]
     rows = jnp.arange(n)
