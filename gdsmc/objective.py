@@ -37,7 +37,7 @@ from jaxtyping import PRNGKeyArray
 from .conditions import Conditions
 from .cost import TrackingCost
 from .dynamics import Plant
-from .parallel import blocks_the_pool, check_workers, default_workers, thread_map
+from .parallel import check_workers, default_workers, thread_map
 from .references import AbstractReference
 
 GRADIENTS = ("autodiff", "forward", "reverse", "fd")
@@ -222,24 +222,10 @@ def _unflatten(theta, flat):
     )
 
 
-_BLOCKS: dict = {}  # (program, argument structure and shapes) -> blocks_the_pool
-
-
-def _side_by_side(fn, *args) -> bool:
-    """Whether `fn`'s program on `args` may run side by side with another
-    (`parallel.blocks_the_pool`), checked once a structure."""
-    leaves, tree = jax.tree.flatten(args)
-    key = (fn, tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves))
-    if key not in _BLOCKS:
-        _BLOCKS[key] = blocks_the_pool(fn.lower(*args).as_text())
-    return not _BLOCKS[key]
-
-
 def _forward(problem, theta, key, flat, workers):
     P = flat.size
     groups = _groups(np.eye(P, dtype=flat.dtype), min(workers, P))
-    at_once = workers if _side_by_side(_tangents, problem, theta, key, groups[0]) else 1
-    outs = list(thread_map(lambda V: _tangents(problem, theta, key, V), groups, at_once))
+    outs = list(thread_map(lambda V: _tangents(problem, theta, key, V), groups, workers))
     g = np.concatenate([np.asarray(o[2]) for o in outs])[:P]
     return outs[0][0], g, all(bool(o[1]) for o in outs)
 
@@ -248,10 +234,7 @@ def _finite_differences(problem, theta, key, flat, workers, h):
     P = flat.size
     steps = h * np.eye(P, dtype=flat.dtype)
     points = np.concatenate([flat[None], flat[None] + steps, flat[None] - steps])
-    # checked on all the points in one program, which is what runs if the groups may not
-    # run side by side (one vmapped program is faster than its groups in turn)
-    whole = _side_by_side(_costs, problem, theta, points, key)
-    groups = _groups(points, min(workers, len(points)) if whole else 1)
+    groups = _groups(points, min(workers, len(points)))
     outs = list(thread_map(lambda X: _costs(problem, theta, X, key), groups, workers))
     cs = np.concatenate([np.asarray(o[0]) for o in outs])[: len(points)]
     ok = bool(np.all(np.concatenate([np.asarray(o[1]) for o in outs])[: len(points)]))
