@@ -6,6 +6,8 @@ simulation -> metrics and cost -> tuning -> sweeps.
 
 from . import metrics as metrics
 from . import parallel as parallel
+from . import reaching as reaching
+from . import surfaces as surfaces
 from .controllers import AbstractController as AbstractController
 from .controllers import ComputedTorqueController as ComputedTorqueController
 from .controllers import LinearPID as LinearPID
@@ -22,6 +24,12 @@ from .references import Sinusoid as Sinusoid
 from .references import SmoothStep as SmoothStep
 from .references import Step as Step
 from .references import default_step as default_step
+from .reaching import AbstractReaching as AbstractReaching
+from .reaching import AdaptiveRate as AdaptiveRate
+from .reaching import ConstantRate as ConstantRate
+from .reaching import ExponentialRate as ExponentialRate
+from .reaching import PowerRate as PowerRate
+from .reaching import SuperTwisting as SuperTwisting
 from .rosenbrock import Rodas4 as Rodas4
 from .rosenbrock import Rodas5P as Rodas5P
 from .simulate import RK4 as RK4
@@ -31,6 +39,12 @@ from .simulate import Trajectory as Trajectory
 from .simulate import default_solver as default_solver
 from .simulate import relative_noise as relative_noise
 from .simulate import simulate as simulate
+from .surfaces import AbstractSurface as AbstractSurface
+from .surfaces import FastTerminalSurface as FastTerminalSurface
+from .surfaces import LinearSurface as LinearSurface
+from .surfaces import NonsingularTerminalSurface as NonsingularTerminalSurface
+from .surfaces import PIDSurface as PIDSurface
+from .surfaces import TerminalSurface as TerminalSurface
 from .sweep import SweepResult as SweepResult
 from .sweep import sweep as sweep
 from .tune import TuneResult as TuneResult

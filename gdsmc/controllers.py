@@ -1,52 +1,67 @@
-"""Controllers: the paper's sliding mode controller and two baselines (PAPER.md §2).
+"""Controllers: the sliding mode controller family and two baselines (PAPER.md §2).
 
 Every controller is an `eqx.Module` called as
 
-    ctrl(model, q, qd, q_d, qd_d, qdd_d, z=None) -> F
+    ctrl(model, q, qd, q_d, qd_d, qdd_d, z=None, state=()) -> F
 
 on any `Plant`-like `model` (`mass_matrix`, `bias`, `input_matrix`) with n coordinates:
 `q`, `qd` the (measured) state, `q_d`, `qd_d`, `qdd_d` the reference and its derivatives,
 `z = ∫ (q - q_d) dt` the integrated error (the closed loop carries it for every
-controller). It returns the actuator inputs F = B(q)⁻¹ u for the generalized force u of
-`generalized_force`. Gains are pytree leaves, so `jax.grad` reaches them.
+controller), `state` the controller's own state (`init_state(n)` at t = 0, rate
+`state_derivative`; the closed loop integrates it with the plant). It returns the
+actuator inputs F = B(q)⁻¹ u for the generalized force u of `generalized_force`. Gains
+are pytree leaves, so `jax.grad` reaches them.
 """
 
 from __future__ import annotations
 
 import abc
-from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+import numpy as np
+from jaxtyping import Array, Float, PyTree
 
 from .dynamics import solve_input
 from .linalg import matvec
 from .params import as_float_array, check_values
+from .reaching import SWITCHINGS, AbstractReaching, ConstantRate, check_choice
+from .surfaces import AbstractSurface, LinearSurface, PIDSurface, check_coordinates
 
-SURFACES = ("pd", "pid")
-SWITCHINGS = ("tanh", "sat", "sign")
-
-
-def _check_choice(owner: str, name: str, value: str, allowed: tuple[str, ...]):
-    if value not in allowed:
-        raise ValueError(f"{owner}.{name} must be one of {allowed}, got {value!r}")
+# The paper's surfaces by their old names (`SlidingModeController(surface="pd" | "pid")`).
+SURFACES = {"pd": LinearSurface, "pid": PIDSurface}
 
 
 class AbstractController(eqx.Module):
-    """A control law u(q, q̇, reference, z) in generalized forces, mapped to actuators."""
+    """A control law u(q, q̇, reference, z, state) in generalized forces, mapped to actuators.
+
+    A stateless law implements `generalized_force` and `sliding_surface`; one with memory
+    also `init_state` and `state_derivative`.
+    """
 
     @abc.abstractmethod
-    def generalized_force(self, model, q, qd, q_d, qd_d, qdd_d, z=None) -> Float[Array, " n"]:
+    def generalized_force(
+        self, model, q, qd, q_d, qd_d, qdd_d, z=None, state=()
+    ) -> Float[Array, " n"]:
         """u, the generalized force the law asks for."""
 
     @abc.abstractmethod
     def sliding_surface(self, q, qd, q_d, qd_d, z=None) -> Float[Array, " n"]:
         """The error combination the law drives to zero (for SMC, the paper's S)."""
 
-    def __call__(self, model, q, qd, q_d, qd_d, qdd_d, z=None) -> Float[Array, " m"]:
+    def init_state(self, n: int) -> PyTree[Float[Array, " n"]]:
+        """The controller's state at t = 0 for n coordinates (none by default). Raises
+        `ValueError` if a gain is neither scalar nor one per coordinate."""
+        return ()
+
+    def state_derivative(self, q, qd, q_d, qd_d, z, state) -> PyTree[Float[Array, " n"]]:
+        """d state/dt at the measured state and reference."""
+        return ()
+
+    def __call__(self, model, q, qd, q_d, qd_d, qdd_d, z=None, state=()) -> Float[Array, " m"]:
         """Actuator inputs F = B(q)⁻¹ u (B = `model.input_matrix`, square and invertible)."""
-        u = self.generalized_force(model, q, qd, q_d, qd_d, qdd_d, z)
+        u = self.generalized_force(model, q, qd, q_d, qd_d, qdd_d, z, state)
         return solve_input(model, q, u)
 
 
@@ -54,20 +69,37 @@ def _z(z, e):
     return jnp.zeros_like(e) if z is None else z
 
 
+def _check_state(owner: str, state, n: int):
+    for path, leaf in jax.tree_util.tree_leaves_with_path(state):
+        if np.shape(leaf) != (n,):
+            raise ValueError(
+                f"{owner}.init_state({n}): every state leaf must have shape ({n},), got "
+                f"shape {np.shape(leaf)} at {jax.tree_util.keystr(path) or 'the root'}"
+            )
+
+
 class SlidingModeController(AbstractController):
-    """The paper's sliding mode controller (eq 28, 35-40).
+    """A sliding mode controller: a sliding surface and a reaching law.
 
-    Surface, with e = q - q_d:
-    - `"pd"`:  S = ė + λe (eq 28);
-    - `"pid"`: S = ė + λe + (λ/2)² z, ż = e (eq 35).
+    Per coordinate, e = q - q_d. The `surface` gives S(e, ė, z) and the acceleration a that
+    keeps Ṡ = 0, the `reaching` law a generalized force r(S, state); with the controller's
+    model D̂, biaŝ:
 
-    Law (eq 37-40), in generalized forces, with the controller's model D̂, biaŝ:
+        u = D̂(q) a + biaŝ(q, q̇) + r,       F = B(q)⁻¹ u
 
-        u = D̂(q) (q̈_d - λė [- (λ/2)² e for "pid"]) + biaŝ(q, q̇) - K switch(S/φ)
+    so that, on a perfect model, Ṡ = (∂S/∂ė) D⁻¹ r.
 
-    so that, on a perfect model, Ṡ = -D⁻¹ K switch(S/φ).
+    Two ways to build one:
 
-    **Arguments:**
+    - `SlidingModeController(surface=gdsmc.FastTerminalSurface(...),
+      reaching=gdsmc.SuperTwisting(...))`: any `AbstractSurface` with any
+      `AbstractReaching` (yours too);
+    - the paper's law (eq 28, 35-40), `SlidingModeController(lam, K, phi, surface="pd",
+      switching="tanh")`: `LinearSurface(lam)` (`"pd"`: S = ė + λe, eq 28) or
+      `PIDSurface(lam)` (`"pid"`: S = ė + λe + (λ/2)² z, eq 35) with
+      `ConstantRate(K, phi, switching)` (r = -K sw(S/φ)).
+
+    **Arguments (the paper's form):**
     - `lam`: λ > 0, the surface slope (1/s); scalar or one per coordinate.
     - `K`: K ≥ 0, the switching gain (N or N m); scalar or one per coordinate.
     - `phi`: φ > 0, the boundary-layer width of the switching function; scalar or per
@@ -76,49 +108,86 @@ class SlidingModeController(AbstractController):
     - `switching`: `"tanh"` (tanh(S/φ), smooth: what gradients need), `"sat"`
       (clip(S/φ, -1, 1)) or `"sign"` (sgn(S), the discontinuous law; use it with
       `FixedStep` to see chattering).
+
+    `lam`, `K`, `phi` and `switching` read through to `surface.lam`, `reaching.K`,
+    `reaching.phi` and `reaching.switching` (the very leaves, so `eqx.tree_at` and `tune`
+    find them); tune any other parameter by its dotted path (`"reaching.k1"`).
     """
 
-    lam: Float[Array, "*n"] = eqx.field(converter=as_float_array)
-    K: Float[Array, "*n"] = eqx.field(converter=as_float_array)
-    phi: Float[Array, "*n"] = eqx.field(converter=as_float_array)
-    surface: Literal["pd", "pid"] = eqx.field(static=True, default="pd")
-    switching: Literal["tanh", "sat", "sign"] = eqx.field(static=True, default="tanh")
+    surface: AbstractSurface
+    reaching: AbstractReaching
 
-    def __check_init__(self):
-        _check_choice("SlidingModeController", "surface", self.surface, SURFACES)
-        _check_choice("SlidingModeController", "switching", self.switching, SWITCHINGS)
-        check_values("SlidingModeController", "lam", self.lam, positive=True)
-        check_values("SlidingModeController", "K", self.K, nonneg=True)
-        check_values("SlidingModeController", "phi", self.phi, positive=True)
+    def __init__(self, lam=None, K=None, phi=None, surface="pd", switching=None, *, reaching=None):
+        if isinstance(surface, AbstractSurface) or reaching is not None:
+            given = {"lam": lam, "K": K, "phi": phi, "switching": switching}
+            mixed = [k for k, v in given.items() if v is not None]
+            if mixed:
+                raise ValueError(
+                    f"SlidingModeController: with surface and reaching modules, {mixed} "
+                    "belong to those modules, not to the controller"
+                )
+            if not isinstance(surface, AbstractSurface):
+                raise ValueError(
+                    f"SlidingModeController.surface must be an AbstractSurface, got {surface!r}"
+                )
+            if not isinstance(reaching, AbstractReaching):
+                raise ValueError(
+                    f"SlidingModeController.reaching must be an AbstractReaching, got {reaching!r}"
+                )
+            self.surface, self.reaching = surface, reaching
+            return
+        # The paper's form, checked under the controller's own name.
+        switching = "tanh" if switching is None else switching
+        check_choice("SlidingModeController", "surface", surface, tuple(SURFACES))
+        check_choice("SlidingModeController", "switching", switching, SWITCHINGS)
+        for name, value, sign in (
+            ("lam", lam, "positive"),
+            ("K", K, "nonneg"),
+            ("phi", phi, "positive"),
+        ):
+            if value is None:
+                raise ValueError(f"SlidingModeController.{name} is required (got None)")
+            check_values("SlidingModeController", name, as_float_array(value), **{sign: True})
+        self.surface = SURFACES[surface](lam)
+        self.reaching = ConstantRate(K, phi, switching)
 
-    def switch(self, S: Float[Array, " n"]) -> Float[Array, " n"]:
-        """The switching function of S/φ."""
-        x = S / jnp.broadcast_to(self.phi, S.shape)
-        if self.switching == "tanh":
-            return jnp.tanh(x)
-        if self.switching == "sat":
-            return jnp.clip(x, -1.0, 1.0)
-        return jnp.sign(x)
+    @property
+    def lam(self):
+        return self.surface.lam
+
+    @property
+    def K(self):
+        return self.reaching.K
+
+    @property
+    def phi(self):
+        return self.reaching.phi
+
+    @property
+    def switching(self) -> str:
+        return self.reaching.switching
 
     def sliding_surface(self, q, qd, q_d, qd_d, z=None):
-        """S (eq 28 or 35)."""
-        e, ed = q - q_d, qd - qd_d
-        lam = jnp.broadcast_to(self.lam, e.shape)
-        S = ed + lam * e
-        if self.surface == "pid":
-            S = S + (lam / 2) ** 2 * _z(z, e)
-        return S
+        """S."""
+        e = q - q_d
+        return self.surface.value(e, qd - qd_d, _z(z, e))
 
-    def generalized_force(self, model, q, qd, q_d, qd_d, qdd_d, z=None):
-        """u, eq 37-40."""
+    def generalized_force(self, model, q, qd, q_d, qd_d, qdd_d, z=None, state=()):
+        """u = D̂(q) a + biaŝ(q, q̇) + r."""
         e, ed = q - q_d, qd - qd_d
-        lam = jnp.broadcast_to(self.lam, e.shape)
-        a = qdd_d - lam * ed
-        if self.surface == "pid":
-            a = a - (lam / 2) ** 2 * e
-        S = self.sliding_surface(q, qd, q_d, qd_d, z)
-        K = jnp.broadcast_to(self.K, e.shape)
-        return matvec(model.mass_matrix(q), a) + model.bias(q, qd) - K * self.switch(S)
+        a = self.surface.acceleration(e, ed, _z(z, e), qdd_d)
+        r = self.reaching.force(self.sliding_surface(q, qd, q_d, qd_d, z), state)
+        return matvec(model.mass_matrix(q), a) + model.bias(q, qd) + r
+
+    def init_state(self, n):
+        check_coordinates(self.surface, n)
+        check_coordinates(self.reaching, n)
+        state = self.reaching.init_state(n)
+        _check_state(type(self.reaching).__name__, state, n)
+        return state
+
+    def state_derivative(self, q, qd, q_d, qd_d, z, state):
+        return self.reaching.state_derivative(self.sliding_surface(q, qd, q_d, qd_d, z), state)
 
 
 class ComputedTorqueController(AbstractController):
@@ -142,7 +211,7 @@ class ComputedTorqueController(AbstractController):
         e = q - q_d
         return qd - qd_d + jnp.broadcast_to(self.kp / self.kd, e.shape) * e
 
-    def generalized_force(self, model, q, qd, q_d, qd_d, qdd_d, z=None):
+    def generalized_force(self, model, q, qd, q_d, qd_d, qdd_d, z=None, state=()):
         e, ed = q - q_d, qd - qd_d
         a = qdd_d - jnp.broadcast_to(self.kd, e.shape) * ed - jnp.broadcast_to(self.kp, e.shape) * e
         return matvec(model.mass_matrix(q), a) + model.bias(q, qd)
@@ -173,6 +242,6 @@ class LinearPID(AbstractController):
         kd = jnp.broadcast_to(self.kd, e.shape)
         return qd - qd_d + (self.kp * e + self.ki * _z(z, e)) / kd
 
-    def generalized_force(self, model, q, qd, q_d, qd_d, qdd_d, z=None):
+    def generalized_force(self, model, q, qd, q_d, qd_d, qdd_d, z=None, state=()):
         e = q - q_d
         return -(self.kp * e + self.ki * _z(z, e) + self.kd * (qd - qd_d))

@@ -32,7 +32,16 @@ SUMMARY_KEYS = (
     "control_rms",
     "control_peak",
     "chattering",
+    "chattering_index",
+    "control_effort",
+    "reaching_time",
+    "steady_state_error",
 )
+
+# The share of the run at its end over which `summary`'s steady_state_error averages.
+STEADY_STATE_FRACTION = 0.1
+# `summary`'s reaching_time: ‖S‖₂ down to this fraction of its largest value.
+REACHED_FRACTION = 0.01
 
 # The scalar headline numbers of a run: what sweeps keep per sample and tables report.
 HEADLINE_KEYS = (
@@ -158,8 +167,8 @@ def summary(traj, reference) -> dict[str, Array]:
 
     **Arguments:**
 
-    - `traj`: anything with array attributes `ts` (T,), `q` (T, n), `e` (T, n) = q - q_d
-      and `F` (T, m), such as a `gdsmc.Trajectory`.
+    - `traj`: anything with array attributes `ts` (T,), `q` (T, n), `e` (T, n) = q - q_d,
+      `S` (T, n) the sliding surface and `F` (T, m), such as a `gdsmc.Trajectory`.
     - `reference`: callable `reference(t) -> (q_d, qd_d, qdd_d)` with attribute `q0` (n,),
       such as a step reference. The step is taken from `q0` to `reference(ts[-1])[0]`.
 
@@ -182,6 +191,18 @@ def summary(traj, reference) -> dict[str, Array]:
     - `chattering`: mean over intervals and actuators of |ΔF/Δt| between consecutive
       saved samples: a sample-based index that depends on the saving grid, so compare it
       only between runs saved on the same grid.
+
+    The sliding-mode metrics, on the saved grid t_0 < ... < t_end:
+
+    - `chattering_index`: Σ_k Σ_j |F_j(t_{k+1}) - F_j(t_k)| / (t_end - t_0), the total
+      variation of the actuator inputs per second (N/s). It depends on the grid (a finer
+      grid sees more of a fast oscillation): compare runs saved on the same grid.
+    - `control_effort`: ∫ Σ_j F_j² dt by the trapezoid rule (N² s).
+    - `reaching_time`: the first saved t with ‖S(t)‖₂ ≤ 0.01 max_t ‖S(t)‖₂ (s); NaN if
+      never.
+    - `steady_state_error`: the mean of ‖e(t)‖₂ over the saved t ≥ t_0 + 0.9 (t_end - t_0)
+      (not `step_info`'s |y[-1] - yf| of the same name, which is per joint at the last
+      sample).
     """
     ts = jnp.asarray(traj.ts)
     q = jnp.asarray(traj.q)
@@ -203,6 +224,11 @@ def summary(traj, reference) -> dict[str, Array]:
     settling_time = jnp.max(jnp.where(considered, info["settling_time"], -jnp.inf))
 
     dF_dt = jnp.diff(F, axis=0) / jnp.diff(ts)[:, None]
+    duration = ts[-1] - ts[0]
+    S_norm = jnp.linalg.norm(jnp.asarray(traj.S), axis=1)
+    reached, any_reached = _first_true(S_norm <= REACHED_FRACTION * jnp.max(S_norm))
+    late = ts >= ts[0] + (1 - STEADY_STATE_FRACTION) * duration
+    e_norm = jnp.linalg.norm(e, axis=1)
     return {
         "rms_error": jnp.sqrt(jnp.mean(e**2)),
         "rms_error_joint": jnp.sqrt(jnp.mean(e**2, axis=0)),
@@ -214,4 +240,8 @@ def summary(traj, reference) -> dict[str, Array]:
         "control_rms": jnp.sqrt(jnp.mean(F**2)),
         "control_peak": jnp.max(jnp.abs(F)),
         "chattering": jnp.mean(jnp.abs(dF_dt)),
+        "chattering_index": jnp.sum(jnp.abs(jnp.diff(F, axis=0))) / duration,
+        "control_effort": jnp.trapezoid(jnp.sum(F**2, axis=1), ts),
+        "reaching_time": jnp.where(any_reached, ts[reached], jnp.nan),
+        "steady_state_error": jnp.sum(jnp.where(late, e_norm, 0.0)) / jnp.sum(late),
     }

@@ -1,8 +1,11 @@
 """The closed loop, integrated by diffrax: the one place gdsmc builds a solve.
 
-State y = (q, q̇, z) with z = ∫ e dt. Plant (true arm):
+State y = (q, q̇, z, x) with z = ∫ e dt and x the controller's own state (a pytree),
+or y = (q, q̇, z) for a stateless controller (diffrax's save buffers cannot hold an empty
+pytree, and the solve of a stateless law stays exactly what it was). Plant (true arm):
 
-    D(q) q̈ + bias(q, q̇) = B(q) F + d(t),     F = controller(model, q + n(t), q̇, ref(t), z)
+    D(q) q̈ + bias(q, q̇) = B(q) F + d(t),     F = controller(model, q + n(t), q̇, ref(t), z, x)
+    ẋ = controller.state_derivative(q + n(t), q̇, ref(t), z, x)
 
 with the controller's `model` (default: the plant itself, the certain case), an optional
 input disturbance d(t) on the generalized forces and optional measurement noise n(t).
@@ -17,7 +20,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, PRNGKeyArray
+from jaxtyping import Array, Bool, Float, PRNGKeyArray, PyTree
 
 from .controllers import AbstractController
 from .disturbances import BandLimitedWhiteNoise, noise_for_std
@@ -58,6 +61,7 @@ class _Held(eqx.Module):
     """What a `FixedStep` step holds constant over the step (None: evaluated per stage)."""
 
     F: Array | None = None  # the control, sampled at the step's start (zero-order hold)
+    dx: object = None  # the controller state's rate, sampled with it (forward Euler)
     d: Array | None = None  # a sampled (piecewise-constant) disturbance: its step's sample
     n: Array | None = None  # a sampled measurement noise: its step's sample
 
@@ -79,14 +83,20 @@ class _FixedRK4(RK4):
         loop, mid = args, 0.5 * (t0 + t1)  # args is the ClosedLoop
         d = loop.disturbance(mid) if _sampled(loop.disturbance) else None
         n = loop.measurement(mid) if _sampled(loop.measurement) else None
-        F = loop.law(t0, y0, n)[0] if self.hold else None
-        return super().step(terms, t0, t1, y0, _Held(F, d, n), solver_state, made_jump)
+        F, dx = (None, None)
+        if self.hold:
+            F, *_, dx = loop.law(t0, y0, n)
+        return super().step(terms, t0, t1, y0, _Held(F, dx, d, n), solver_state, made_jump)
 
 
 class FixedStep(eqx.Module):
     """Fixed-step classical RK4 with step `dt` (seconds), like Simulink's ode4, with the
     controller sampled at each step and its output held over the step (a digital
     controller at 1/dt Hz, zero-order hold).
+
+    The controller's own state (super-twisting's v, an adaptive gain) is updated as a
+    digital controller does: its rate is sampled with the control and held over the
+    step, i.e. forward Euler at dt.
 
     This is what the discontinuous "sign" law needs: adaptive steps cannot resolve
     chattering, and evaluating sgn(S) inside the RK4 stages lets opposite-signed stages
@@ -120,7 +130,9 @@ class FixedStep(eqx.Module):
 class Trajectory(eqx.Module):
     """A closed-loop run on the saved grid `ts` (T,).
 
-    `q`, `qd`, `z` (T, n) the state; `F` (T, m) actuator inputs, `u` (T, n) generalized
+    `q`, `qd`, `z` (T, n) the state (z = ∫ e dt); `controller_state` the controller's own
+    state (its `init_state` pytree, each leaf with a leading T axis; `()` for a stateless
+    law); `F` (T, m) actuator inputs, `u` (T, n) generalized
     forces, `S` (T, n) sliding surface, `e` (T, n) = q - q_d: the law evaluated at the
     saved states. `ok`: the solve succeeded and every saved value is finite;
     `admissible`: False when the run was stopped because the plant left its `admissible`
@@ -140,6 +152,7 @@ class Trajectory(eqx.Module):
     admissible: Bool[Array, ""]
     result: diffrax.RESULTS
     stats: dict
+    controller_state: PyTree = ()
 
 
 class ClosedLoop(eqx.Module):
@@ -157,17 +170,19 @@ class ClosedLoop(eqx.Module):
 
     def law(self, t, y, noise=None):
         """(F, u, S, e) at time t and state y, as the controller sees it (`noise`: the
-        measurement noise's value, if already known)."""
-        q, qd, z = y
+        measurement noise's value, if already known), and the controller state's rate."""
+        q, qd, z, x = _unpack(y)
         if noise is None and self.measurement is not None:
             noise = self.measurement(t)
         q_meas = q if noise is None else q + noise
         q_d, qd_d, qdd_d = self.reference(t)
         c = self.controller
         m = self.plant if self.model is None else self.model
-        u = c.generalized_force(m, q_meas, qd, q_d, qd_d, qdd_d, z)
+        u = c.generalized_force(m, q_meas, qd, q_d, qd_d, qdd_d, z, x)
         F = solve_input(m, q_meas, u)
-        return F, u, c.sliding_surface(q_meas, qd, q_d, qd_d, z), q_meas - q_d
+        S = c.sliding_surface(q_meas, qd, q_d, qd_d, z)
+        dx = c.state_derivative(q_meas, qd, q_d, qd_d, z, x)
+        return F, u, S, q_meas - q_d, dx
 
     def __call__(self, t, y, args):
         # A nested jit: diffrax and lineax re-trace the vector field many times (each
@@ -177,15 +192,26 @@ class ClosedLoop(eqx.Module):
         return _vector_field(self, t, y, args)
 
     def vector_field(self, t, y, args):
-        """(q̇, q̈, e): the closed loop's right-hand side (what `__call__` jits)."""
-        q, qd, _ = y
+        """(q̇, q̈, e, ẋ): the closed loop's right-hand side (what `__call__` jits)."""
+        q, qd = y[0], y[1]
         held = args if isinstance(args, _Held) else _Held()  # FixedStep's held values
-        F, _, _, e = self.law(t, y, held.n)
-        F = F if held.F is None else held.F
+        F, _, _, e, dx = self.law(t, y, held.n)
+        if held.F is not None:
+            F, dx = held.F, held.dx
         Q = matvec(self.plant.input_matrix(q), F)
         if self.disturbance is not None:
             Q = Q + (self.disturbance(t) if held.d is None else held.d)
-        return qd, forward_dynamics(self.plant, q, qd, Q), e
+        return _pack(qd, forward_dynamics(self.plant, q, qd, Q), e, dx)
+
+
+def _unpack(y):
+    """(q, q̇, z, x) from a closed-loop state, x = () for a stateless controller."""
+    return (*y, ()) if len(y) == 3 else y
+
+
+def _pack(q, qd, z, x):
+    """The closed-loop state (q, q̇, z, x), or (q, q̇, z) when x has no leaves."""
+    return (q, qd, z, x) if jax.tree.leaves(x) else (q, qd, z)
 
 
 _vector_field = eqx.filter_jit(lambda loop, t, y, args: loop.vector_field(t, y, args))
@@ -196,14 +222,14 @@ def _stop_conditions(plant, divergence):
     `divergence`, and, if the plant defines `admissible(q, q̇)`, leaving that set."""
 
     def diverged(t, y, args, **kwargs):
-        q, qd, _ = y
+        q, qd = y[0], y[1]
         return jnp.maximum(jnp.max(jnp.abs(q)), jnp.max(jnp.abs(qd))) > divergence
 
     if not hasattr(plant, "admissible"):
         return (diverged,)
 
     def inadmissible(t, y, args, **kwargs):
-        q, qd, _ = y
+        q, qd = y[0], y[1]
         return ~plant.admissible(q, qd)
 
     return diverged, inadmissible
@@ -259,13 +285,15 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
         max_steps=max_steps,
         throw=False,
     )
-    q, qd, z = sol.ys
-    F, u, S, e = jax.vmap(loop.law)(sol.ts, sol.ys)
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in (q, qd, z, F)]))
+    q, qd, z, x = _unpack(sol.ys)
+    F, u, S, e, _ = jax.vmap(loop.law)(sol.ts, sol.ys)
+    finite = jnp.all(
+        jnp.stack([jnp.all(jnp.isfinite(a)) for a in (q, qd, z, F, *jax.tree.leaves(x))])
+    )
     ok = (sol.result == diffrax.RESULTS.successful) & finite
     admissible = ~sol.event_mask[1] if len(stop) > 1 else jnp.array(True)
     stats = {k: sol.stats[k] for k in ("num_steps", "num_accepted_steps", "num_rejected_steps")}
-    return Trajectory(sol.ts, q, qd, z, F, u, S, e, ok, admissible, sol.result, stats)
+    return Trajectory(sol.ts, q, qd, z, F, u, S, e, ok, admissible, sol.result, stats, x)
 
 
 def default_solver(noisy: bool = False) -> diffrax.AbstractSolver:
@@ -372,7 +400,9 @@ def simulate(
         raise ValueError(f"simulate: q0 must be finite, got {np.asarray(q0).tolist()}")
     dtype = q0.dtype
     ts = jnp.asarray(ts, dtype=dtype)
-    y0 = (q0, jnp.zeros_like(q0), jnp.zeros_like(q0))
+    # The controller's state at t = 0 (its shapes checked here, before any compilation).
+    x0 = jax.tree.map(lambda a: jnp.asarray(a, dtype), controller.init_state(q0.shape[0]))
+    y0 = _pack(q0, jnp.zeros_like(q0), jnp.zeros_like(q0), x0)
     loop = ClosedLoop(plant, controller, reference, model, disturbance, measurement)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     traj = _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)

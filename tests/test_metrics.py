@@ -1,5 +1,6 @@
 """gdsmc.metrics against python-control's `step_info` and plain numpy."""
 
+import math
 import types
 
 import control
@@ -255,7 +256,7 @@ def make_case(seed, q0, qf):
         z=np.zeros((T, N)),
         F=F,
         u=rng.normal(size=(T, N)),
-        S=rng.normal(size=(T, N)),
+        S=np.exp(-TS / TS[-1] * 6)[:, None] * (1 + rng.normal(size=(T, N))),
         e=q - qf,
         ok=np.array(True),
     )
@@ -279,7 +280,37 @@ def expected_summary(a, q0, qf):
         "control_rms": np.sqrt(np.mean(F**2)),
         "control_peak": np.abs(F).max(),
         "chattering": np.mean(np.abs(np.diff(F, axis=0) / np.diff(ts)[:, None])),
+        **smc_metrics(ts, e, a["S"], F),
     }
+
+
+def smc_metrics(ts, e, S, F):
+    """The issue's definitions, by loops over the samples."""
+    T = len(ts)
+    variation = sum(abs(F[k + 1, j] - F[k, j]) for k in range(T - 1) for j in range(F.shape[1]))
+    power = (F**2).sum(1)
+    effort = sum(0.5 * (power[k] + power[k + 1]) * (ts[k + 1] - ts[k]) for k in range(T - 1))
+    S_norm = [math.sqrt(sum(x * x for x in row)) for row in S]
+    reached = [t for t, s in zip(ts, S_norm, strict=True) if s <= 0.01 * max(S_norm)]
+    t_late = ts[0] + 0.9 * (ts[-1] - ts[0])
+    late = [np.linalg.norm(row) for t, row in zip(ts, e, strict=True) if t >= t_late]
+    return {
+        "chattering_index": variation / (ts[-1] - ts[0]),
+        "control_effort": effort,
+        "reaching_time": reached[0] if reached else math.nan,
+        "steady_state_error": sum(late) / len(late),
+    }
+
+
+def test_reaching_time_is_nan_when_the_surface_never_gets_there():
+    """A surface that only ever halves never reaches 1% of its peak: NaN, not a time."""
+    ts = np.linspace(0.0, 1.0, 11)
+    S = np.ones((11, 2)) * np.where(ts < 0.5, 1.0, 0.5)[:, None]
+    traj = types.SimpleNamespace(ts=ts, q=np.zeros((11, 2)), e=np.zeros((11, 2)), S=S, F=S)
+    ref = FakeStep(jnp.zeros(2), jnp.zeros(2))
+    got = summary(traj, ref)
+    assert np.isnan(got["reaching_time"])
+    np.testing.assert_allclose(got["chattering_index"], 2 * 0.5 / 1.0, rtol=1e-14)
 
 
 @pytest.mark.parametrize(
