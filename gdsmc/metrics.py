@@ -243,5 +243,5 @@ def summary(traj, reference) -> dict[str, Array]:
         "chattering_index": jnp.sum(jnp.abs(jnp.diff(F, axis=0))) / duration,
         "control_effort": jnp.trapezoid(jnp.sum(F**2, axis=1), ts),
         "reaching_time": jnp.where(any_reached, ts[reached], jnp.nan),
-        "steady_state_error": jnp.sum(jnp.where(late, e_norm, 0.0)) / jnp.sum(late),
+        "steady_state_error": jnp.mean(e_norm, where=late),
     }

@@ -199,9 +199,9 @@ def test_terminal_surface_reaches_zero_at_the_finite_time():
     exact = np.maximum(E0 ** (1 - gamma) - beta * (1 - gamma) * ts, 0) ** (1 / (1 - gamma))
     np.testing.assert_allclose(np.abs(traj.S[:, 0]), 0, atol=1e-7)  # it stays on S = 0
     np.testing.assert_allclose(e, exact, rtol=0, atol=0.01 * E0)
-    # the first time e is within 0.1% of e0 is t* to a few %
+    # e is within 0.1% of e0 first at t*(1 - √1e-3) (the exact curve, γ = 1/2): t* to 3%
     t_hit = ts[np.argmax(np.abs(e) < 1e-3 * E0)]
-    assert abs(t_hit - t_star) < 0.03 * t_star, (t_hit, t_star)
+    assert abs(t_hit - t_star * (1 - math.sqrt(1e-3))) < 0.01 * t_star, (t_hit, t_star)
     assert np.all(np.abs(e[ts > 1.05 * t_star]) < 1e-3 * E0)
 
 
@@ -236,28 +236,32 @@ def _run(reaching, dt, lam=2.0):
 def twisting():
     runs = {dt: _run(SuperTwisting(3.0, 4.0, 1.0, "sign"), dt) for dt in (1e-3, 5e-4)}
     runs["tanh"] = _run(SuperTwisting(3.0, 4.0, 0.01, "tanh"), 1e-3)
-    runs["constant"] = _run(ConstantRate(2.0, 1.0, "sign"), 1e-3)
+    # K = 3 gives the constant rate the super-twisting run's RMS error (0.0879 against
+    # 0.0880; K = 2.5 and 3.5 give 0.0899 and 0.0863)
+    runs["constant"] = _run(ConstantRate(3.0, 1.0, "sign"), 1e-3)
     return runs
 
 
 def test_super_twisting_sign_reaches_an_order_dt_band_and_stays(twisting):
+    """Levant (2003): sampled at τ, the 2-sliding accuracy is |S| ≤ μ τ², inside the
+    issue's O(dt). Measured: max |S| over t ≥ 2 s is 8.5e-6 at dt = 1 ms, 2.1e-6 at 0.5 ms;
+    S enters the band at 0.26 s (it crosses zero earlier while twisting)."""
     bands = {}
     for dt in (1e-3, 5e-4):
         traj = twisting[dt]
         assert bool(traj.ok)
         ts, S = np.asarray(traj.ts), np.abs(np.asarray(traj.S[:, 0]))
-        band = 2 * dt  # |S| ≤ c dt with c = 2 m/s... measured below for both steps
-        inside = S <= band
-        t_reach = ts[np.argmax(inside)]
-        assert inside.any() and t_reach < 2.0, t_reach  # finite time, well inside the run
-        assert np.all(inside[ts >= t_reach]), "left the band after reaching it"
+        band = 20 * dt**2  # m/s, with dt in s: μ = 20 m/s³
+        outside = np.flatnonzero(S > band)
+        t_reach = ts[outside[-1] + 1]  # from here on it stays inside
+        assert t_reach < 1.0, t_reach  # finite time, well inside the 4 s run
         bands[dt] = S[ts >= ST_T1 / 2].max()
         # v took over the disturbance: v ≈ -d on the surface
         v = np.asarray(traj.controller_state[:, 0])
         late = ts >= ST_T1 / 2
         np.testing.assert_allclose(v[late], -np.sin(2 * ts[late]), atol=0.05)
-    # halving dt shrinks the band at least in proportion (Levant: O(dt²) for S)
-    assert bands[5e-4] <= 0.6 * bands[1e-3], bands
+    # halving dt shrinks the band by ~4 (O(dt²)), at least by the 2 of O(dt)
+    assert bands[5e-4] <= 0.35 * bands[1e-3], bands
 
 
 def test_super_twisting_tanh_stays_within_order_phi(twisting):
@@ -267,12 +271,13 @@ def test_super_twisting_tanh_stays_within_order_phi(twisting):
 
 
 def test_super_twisting_chatters_less_than_a_constant_rate(twisting):
-    """At equal RMS error (same surface, same start), the sign law's control switches ±K
-    every sample; super-twisting's is continuous."""
+    """At equal RMS error (same surface, same start; 0.0880 and 0.0879), the sign law's
+    control switches ±K every sample (chattering index 4456 N/s); super-twisting's is
+    continuous (3.7 N/s)."""
     st, const = (gdsmc.metrics.summary(twisting[k], _ref1()) for k in (1e-3, "constant"))
     rms_st, rms_c = float(st["rms_error"]), float(const["rms_error"])
-    assert abs(rms_st - rms_c) < 0.02 * rms_c, (rms_st, rms_c)
-    assert float(st["chattering_index"]) < 0.05 * float(const["chattering_index"]), (
+    assert abs(rms_st - rms_c) < 0.005 * rms_c, (rms_st, rms_c)
+    assert float(st["chattering_index"]) < 1e-2 * float(const["chattering_index"]), (
         float(st["chattering_index"]),
         float(const["chattering_index"]),
     )
@@ -286,27 +291,32 @@ def _ref1():
 
 
 def test_adaptive_gain_rises_while_far_then_settles_and_leak_bounds_it():
-    K0, rate = 0.2, 5.0
-    runs = {}
-    for leak in (0.0, 2.0):
+    """Without a disturbance K̂ rises while |S| is large, then S → 0 and K̂ settles. Under
+    the persistent d(t), with the boundary layer S never reaches 0 and without leak K̂
+    keeps drifting up; with leak, K̂ ≤ K0 + rate max|S| / leak for all t (comparison with
+    K̂̇ = rate max|S| - leak (K̂ - K0))."""
+    K0, rate, leak = 0.2, 5.0, 2.0
+    ts = np.linspace(0, 6, 601)
+
+    def run(leak, disturbance):
         ctrl = SlidingModeController(
             surface=LinearSurface(2.0), reaching=AdaptiveRate(K0, rate, leak, 0.05)
         )
-        runs[leak] = gdsmc.simulate(
-            PLANT, ctrl, _ref1(), 6.0, disturbance=DIST, ts=np.linspace(0, 6, 601)
-        )
-    ts = np.asarray(runs[0.0].ts)
-    K_hat, S = np.asarray(runs[0.0].controller_state[:, 0]), np.asarray(runs[0.0].S[:, 0])
+        traj = gdsmc.simulate(PLANT, ctrl, _ref1(), 6.0, disturbance=disturbance, ts=ts)
+        return np.asarray(traj.controller_state[:, 0]), np.asarray(traj.S[:, 0])
+
+    K_hat, S = run(0.0, None)
     assert K_hat[0] == K0
     assert np.all(np.diff(K_hat) >= -1e-12)  # no leak: K̂̇ = rate |S| ≥ 0
     rise = K_hat[-1] - K0
-    assert K_hat[-1] > 1.0  # it grew past sup |d| = 1, so the disturbance is rejected
-    assert K_hat[-1] - K_hat[ts >= 3.0][0] < 0.05 * rise  # settled in the second half
-    assert np.abs(S[ts >= 3.0]).max() < 0.05  # and the surface is held
-    # with leak: K̂ ≤ K0 + rate max|S| / leak (comparison with K̂̇ = rate S_max - leak (K̂ - K0))
-    K_leak, S_leak = (np.asarray(x[:, 0]) for x in (runs[2.0].controller_state, runs[2.0].S))
-    assert np.all(K_leak <= K0 + rate * np.abs(S_leak).max() / 2.0 + 1e-9)
-    assert np.all(np.isfinite(K_leak)) and K_leak.max() > K0
+    assert rise > 0.1 and np.abs(S[ts >= 3.0]).max() < 1e-3 * np.abs(S).max()
+    assert K_hat[-1] - K_hat[ts >= 3.0][0] < 1e-3 * rise  # settled
+    assert K_hat[ts >= 1.0][0] - K0 > 0.9 * rise  # the rise is in the first second
+    drift, _ = run(0.0, DIST)
+    bounded, S_leak = run(leak, DIST)
+    assert np.all(bounded <= K0 + rate * np.abs(S_leak).max() / leak + 1e-9)
+    late = ts >= 3.0
+    assert np.all(np.diff(drift[late]) >= 0) and drift[-1] > bounded[late].max()
 
 
 # --- bad input ---------------------------------------------------------------------------------
