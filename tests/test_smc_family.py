@@ -462,3 +462,81 @@ def test_controller_state_is_integrated_by_every_solver(solver):
         tol = 1e-4  # the trapezoid rule's error on the 1 ms grid
     np.testing.assert_allclose(v, quad, rtol=0, atol=tol * np.abs(quad).max())
     assert traj.controller_state.shape == (2001, 1)
+
+
+# --- exact gradients of every parameter, against central differences ----------------------------
+
+# Each surface and each reaching law once, on the arm's step test, under sample-and-hold
+# RK4 (dt = 0.1 ms, inside the loop's explicit stability limit): on a fixed grid the
+# derivative is that of the computed cost, so central differences confirm it to ~1e-8,
+# with no adaptive-step noise.
+K_ARM = jnp.array([20.0, 20, 20, 0.5, 0.5, 0.5])
+GRAD_FAMILIES = {
+    "linear+constant": (LinearSurface(5.0), ConstantRate(K_ARM, 0.2)),
+    "pid+exponential": (gdsmc.PIDSurface(5.0), ExponentialRate(K_ARM, 2.0, 0.2)),
+    "terminal+power": (TerminalSurface(3.0, 0.6, 1e-2), gdsmc.PowerRate(K_ARM, 0.5, 0.2, eps=1e-2)),
+    "fast-terminal+super-twisting": (
+        gdsmc.FastTerminalSurface(4.0, 1.0, 0.6, 1e-2),
+        SuperTwisting(K_ARM, 2 * K_ARM, 0.2, eps=1e-2),
+    ),
+    "nonsingular-terminal+adaptive": (
+        gdsmc.NonsingularTerminalSurface(2.0, 1.5, 1e-2),
+        AdaptiveRate(K_ARM, 50.0, 1.0, 0.2),
+    ),
+}
+GRAD_T1, GRAD_DT, FD_STEP = 0.3, 1e-4, 1e-4
+
+
+def _parameters(ctrl):
+    """(dotted path, leaf) of every parameter of the controller's surface and reaching law."""
+    return [
+        (f"{part}.{name}", leaf)
+        for part in ("surface", "reaching")
+        for name, leaf in gdsmc.surfaces.array_fields(getattr(ctrl, part)).items()
+    ]
+
+
+def _scaled_cost(s, ctrl, adjoint):
+    """The tracking cost with parameter i scaled by exp(s_i) (a log-space direction)."""
+    paths = [p for p, _ in _parameters(ctrl)]
+
+    def where(c):
+        return [getattr(getattr(c, p.split(".")[0]), p.split(".")[1]) for p in paths]
+
+    scaled = eqx.tree_at(
+        where, ctrl, [x * jnp.exp(si) for x, si in zip(where(ctrl), s, strict=True)]
+    )
+    traj = gdsmc.simulate(
+        ARM, scaled, REF, GRAD_T1, solver=gdsmc.FixedStep(GRAD_DT), adjoint=adjoint
+    )
+    return gdsmc.TrackingCost()(traj, REF)
+
+
+@eqx.filter_jit
+def _reverse_at(points, ctrl):
+    """Value and reverse-mode gradient at each point (one program: the FD points too)."""
+    f = jax.value_and_grad(_scaled_cost)
+    return jax.vmap(lambda s: f(s, ctrl, diffrax.RecursiveCheckpointAdjoint()))(points)
+
+
+@eqx.filter_jit
+def _forward(s, ctrl):
+    return jax.jacfwd(_scaled_cost)(s, ctrl, diffrax.ForwardMode())
+
+
+@pytest.mark.parametrize("family", list(GRAD_FAMILIES))
+def test_grad_and_forward_mode_match_central_differences(family):
+    surface, reaching = GRAD_FAMILIES[family]
+    ctrl = SlidingModeController(surface=surface, reaching=reaching)
+    P = len(_parameters(ctrl))
+    h = FD_STEP * np.eye(P)
+    points = jnp.asarray(np.concatenate([np.zeros((1, P)), h, -h]))
+    values, grads = _reverse_at(points, ctrl)
+    values = np.asarray(values)
+    fd = (values[1 : P + 1] - values[P + 1 :]) / (2 * FD_STEP)
+    rev, fwd = np.asarray(grads[0]), np.asarray(_forward(jnp.zeros(P), ctrl))
+    names = [p for p, _ in _parameters(ctrl)]
+    assert np.all(np.abs(fd) > 1e-6 * np.abs(values[0])), dict(zip(names, fd, strict=True))
+    for mode, g in (("reverse", rev), ("forward", fwd)):
+        err = np.abs(g - fd) / np.abs(fd)
+        assert np.all(err < 1e-4), (mode, dict(zip(names, err, strict=True)))

@@ -1,0 +1,514 @@
+"""Compare the sliding mode family on the paper's arm and step test.
+
+Six controllers (surface + reaching law), each from hand-picked gains (`FAMILIES` says
+why), then tuned by the same gradient-descent budget with exact gradients on the certain,
+noise-free arm (the paper's protocol), then evaluated untouched: `nominal`, `noise` (40%
+band-limited input noise), `uncertain` (a ±20% perturbed arm, nominal model) and a
+Monte-Carlo sweep (perturbed arms with fresh noise).
+
+    python experiments/compare_controllers.py [--quick] [--out DIR] [--steps 30] ...
+
+Writes config.json, metrics.json, results.md and figures (tracking, control signals with a
+zoom, box plots over the sweep, tuning convergence) to a run directory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+
+import common
+from common import ArmConfig, OutputConfig, ReferenceConfig, check, finite_positive
+
+FAMILIES = (
+    "paper SMC",
+    "PID-SMC",
+    "fast-terminal + exponential",
+    "nonsingular-terminal + constant",
+    "linear + super-twisting",
+    "linear + adaptive",
+)
+CONDITIONS = ("nominal", "noise", "uncertain")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Compare the SMC family: hand-picked gains, the same exact-gradient tuning budget,
+    nominal / 40% noise / ±20% arm and a Monte-Carlo sweep."""
+
+    arm: ArmConfig = ArmConfig()
+    reference: ReferenceConfig = ReferenceConfig()
+    output: OutputConfig = OutputConfig()
+    steps: int = 30
+    """gradient-descent iterations per controller"""
+    learning_rate: float = 0.3
+    """Adam step on J/J0 in the log (or logit) parameters"""
+    noise_level: float = 0.4
+    """input noise: std per channel = level × RMS of the paper SMC's nominal u"""
+    noise_sample_time: float = 0.005
+    """noise sample time [s]"""
+    uncertainty: float = 0.2
+    """relative half-width of the arm perturbation (uncertain condition and sweep)"""
+    sweep: int = 100
+    """Monte-Carlo samples per controller (perturbed arm and fresh noise each)"""
+    seed: int = 0
+    """PRNG seed (noise, perturbed arms)"""
+    quick: bool = False
+    """the same protocol, smaller: 2 s horizon, 4 tuning steps, 6 sweep samples"""
+
+
+def resolve(cfg: Config) -> Config:
+    """Apply --quick, then refuse bad values (naming the field) before anything compiles."""
+    if cfg.quick:
+        cfg = dataclasses.replace(
+            cfg,
+            reference=dataclasses.replace(cfg.reference, t1=min(cfg.reference.t1, 2.0)),
+            steps=min(cfg.steps, 4),
+            sweep=min(cfg.sweep, 6),
+        )
+    finite_positive("reference.t1", cfg.reference.t1)
+    check(cfg.steps >= 0, "steps", cfg.steps, "must be >= 0")
+    finite_positive("learning_rate", cfg.learning_rate)
+    check(cfg.noise_level >= 0, "noise_level", cfg.noise_level, "must be >= 0")
+    finite_positive("noise_sample_time", cfg.noise_sample_time)
+    check(0 <= cfg.uncertainty < 1, "uncertainty", cfg.uncertainty, "must be in [0, 1)")
+    check(cfg.sweep >= 1, "sweep", cfg.sweep, "must be >= 1")
+    return cfg
+
+
+def families():
+    """The hand-picked controllers and the parameters tuned for each (dotted paths).
+
+    Common ground: the paper SMC's trial-and-error gains (experiments/common.py:
+    λ = 5/s, K = 50 N on the lengths and 1 N m on the angles, φ = 0.2, tanh), so each
+    family differs from it only in its own terms:
+
+    - PID-SMC: the same λ, K, φ with the integral surface (eq 35).
+    - fast-terminal + exponential: λ = 5 plus β = 2, γ = 0.6 (the power term doubles the
+      surface slope at |e| = 0.02 m and takes over near zero; ε = 1 mm/mrad), the
+      exponential term k = K/φ/5 (a fifth of the boundary layer's own slope, so the loop
+      is no stiffer than the paper's by more than 20%).
+    - nonsingular-terminal + constant: β = 5, ρ = 1.5 (on S = 0, ė = -(β|e|)^(1/ρ):
+      the paper's 0.2 s time constant at the step size), ε = 1 mm/s.
+    - linear + super-twisting: k1 = 2K (at |S| = φ the proportional term equals the paper's
+      K tanh(1)·1.2), k2 = 10 K/s (v absorbs a constant model error within ~0.1 s).
+    - linear + adaptive: K̂(0) = K0 = K/2, rate = 5 K per unit |S| per s (K̂ reaches K
+      after |S| ≈ 0.1 for 1 s), leak 0.1/s (bounded under noise).
+    """
+    import jax.numpy as jnp
+
+    import gdsmc
+
+    K = jnp.array([50.0, 50, 50, 1, 1, 1])
+    lam, phi = 5.0, 0.2
+    return {
+        "paper SMC": (
+            gdsmc.SlidingModeController(lam, K, phi),
+            ("lam", "K"),
+        ),
+        "PID-SMC": (
+            gdsmc.SlidingModeController(lam, K, phi, surface="pid"),
+            ("lam", "K"),
+        ),
+        "fast-terminal + exponential": (
+            gdsmc.SlidingModeController(
+                surface=gdsmc.FastTerminalSurface(lam, 2.0, 0.6),
+                reaching=gdsmc.ExponentialRate(K, K / phi / 5, phi),
+            ),
+            ("surface.lam", "surface.beta", "surface.gamma", "reaching.K", "reaching.k"),
+        ),
+        "nonsingular-terminal + constant": (
+            gdsmc.SlidingModeController(
+                surface=gdsmc.NonsingularTerminalSurface(5.0, 1.5),
+                reaching=gdsmc.ConstantRate(K, phi),
+            ),
+            ("surface.beta", "surface.rho", "reaching.K"),
+        ),
+        "linear + super-twisting": (
+            gdsmc.SlidingModeController(
+                surface=gdsmc.LinearSurface(lam),
+                reaching=gdsmc.SuperTwisting(2 * K, 10 * K, phi),
+            ),
+            ("surface.lam", "reaching.k1", "reaching.k2"),
+        ),
+        "linear + adaptive": (
+            gdsmc.SlidingModeController(
+                surface=gdsmc.LinearSurface(lam),
+                reaching=gdsmc.AdaptiveRate(K / 2, 5 * K, 0.1, phi),
+            ),
+            ("surface.lam", "reaching.K0", "reaching.rate"),
+        ),
+    }
+
+
+# --- gradient descent on dotted parameter paths ----------------------------------------------
+
+
+def _leaf(ctrl, path):
+    obj = ctrl
+    for part in path.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _owner(ctrl, path):
+    """The module that declares the parameter (for its `intervals`)."""
+    head, _, _ = path.rpartition(".")
+    return _leaf(ctrl, head) if head else ctrl.surface if path == "lam" else ctrl.reaching
+
+
+def _maps(ctrl, paths):
+    """Per path, (to unconstrained, from unconstrained): log for a positive parameter,
+    a scaled logit for one declared inside an open interval (lo, hi)."""
+    import jax
+    import jax.numpy as jnp
+
+    maps = []
+    for p in paths:
+        lo_hi = _owner(ctrl, p).intervals.get(p.rpartition(".")[2])
+        if lo_hi is None:
+            maps.append((jnp.log, jnp.exp))
+        else:
+            lo, hi = lo_hi
+            maps.append(
+                (
+                    lambda x, lo=lo, hi=hi: jnp.log((x - lo) / (hi - x)),
+                    lambda u, lo=lo, hi=hi: lo + (hi - lo) * jax.nn.sigmoid(u),
+                )
+            )
+    return maps
+
+
+def gradient_descent(arm, ctrl, ref, t1, paths, steps, learning_rate):
+    """Adam on J(θ)/J(θ0) with the exact gradient (forward mode through the solve), θ
+    the parameters at `paths` (broadcast to one per coordinate), in log space, or logit
+    space for a bounded one. Returns the best controller and the cost history.
+
+    A stand-in for `gdsmc.tune` with dotted paths (the tuning issue) until it lands; a
+    step whose solve fails is halved and retried, as `tune` does."""
+    import diffrax
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import optax
+
+    import gdsmc
+
+    n = ref.q0.shape[0]
+    maps = _maps(ctrl, paths)
+    ctrl = eqx.tree_at(
+        lambda c: [_leaf(c, p) for p in paths],
+        ctrl,
+        [jnp.broadcast_to(_leaf(ctrl, p), (n,)) for p in paths],
+    )
+    theta0 = jnp.stack([to(_leaf(ctrl, p)) for p, (to, _) in zip(paths, maps, strict=True)])
+    cost = gdsmc.TrackingCost()
+
+    def build(theta):
+        values = [back(theta[i]) for i, (_, back) in enumerate(maps)]
+        return eqx.tree_at(lambda c: [_leaf(c, p) for p in paths], ctrl, values)
+
+    def J(theta):
+        traj = gdsmc.simulate(
+            arm, build(theta), ref, t1, adjoint=diffrax.ForwardMode(), throw=False
+        )
+        return jnp.where(traj.ok, cost(traj, ref), jnp.inf)
+
+    @jax.jit
+    def value_and_grad(theta):
+        basis = jnp.eye(theta.size, dtype=theta.dtype).reshape(-1, *theta.shape)
+        value, tangents = jax.vmap(lambda t: jax.jvp(J, (theta,), (t,)), out_axes=(None, 0))(basis)
+        return value, tangents.reshape(theta.shape)
+
+    opt = optax.adam(learning_rate)
+    theta, state = theta0, opt.init(theta0)
+    j0, g = value_and_grad(theta)
+    j0 = float(j0)
+    history, best = [1.0], (j0, theta)
+    scale = 1.0
+    for _ in range(steps):
+        updates, new_state = opt.update(g / j0, state)
+        trial = theta + scale * updates
+        j, g_trial = value_and_grad(trial)
+        if not np.isfinite(float(j)) or not np.all(np.isfinite(np.asarray(g_trial))):
+            scale /= 2
+            if scale < 1 / 64:
+                break
+            continue
+        theta, state, g = trial, new_state, g_trial
+        history.append(float(j) / j0)
+        if float(j) < best[0]:
+            best = (float(j), theta)
+    return build(best[1]), np.asarray(history)
+
+
+# --- evaluation ------------------------------------------------------------------------------
+
+METRICS = (
+    "rms_error",
+    "overshoot_pct",
+    "settling_time",
+    "chattering_index",
+    "control_effort",
+    "reaching_time",
+    "steady_state_error",
+)
+
+
+def evaluate(arm, ctrl, ref, t1, plant, disturbance):
+    """One run (the controller's model is always the nominal arm, so the certain, the
+    uncertain and the sweep runs share one compiled program per solver)."""
+
+    import gdsmc
+
+    traj = gdsmc.simulate(plant, ctrl, ref, t1, model=arm, disturbance=disturbance, throw=False)
+    m = gdsmc.metrics.summary(traj, ref)
+    row = {k: float(m[k]) if bool(traj.ok) else float("nan") for k in METRICS}
+    row["ok"] = bool(traj.ok)
+    return traj, row
+
+
+def run(cfg: Config) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import gdsmc
+
+    a = cfg.arm
+    arm = gdsmc.ContinuumArm(
+        gdsmc.ArmParams(m=a.m, I=a.I, k=a.k, c=a.c, l=a.l, s0=a.s0, g=a.g), rotation=a.rotation
+    )
+    ref = gdsmc.default_step(arm, cfg.reference.amplitude)
+    t1 = cfg.reference.t1
+    fams = families()
+    key = jax.random.key(cfg.seed)
+    k_noise, k_arm, k_sweep = jax.random.split(key, 3)
+    # One disturbance for every controller: 40% of the paper SMC's nominal u RMS.
+    paper_u = gdsmc.simulate(arm, fams["paper SMC"][0], ref, t1).u
+    std = cfg.noise_level * jnp.sqrt(jnp.mean(paper_u**2, axis=0))
+    noise = gdsmc.noise_for_std(std, cfg.noise_sample_time, k_noise)
+    uncertain = arm.perturbed(k_arm, cfg.uncertainty)
+    sweep_keys = jax.random.split(k_sweep, cfg.sweep)
+
+    out = {"ref": ref, "t1": t1, "tuned": {}, "history": {}, "results": {}, "trajs": {}}
+    out["sweep"], out["timings"] = {}, {}
+    for name in FAMILIES:
+        t = time.perf_counter()
+        start, paths = fams[name]
+        print(f"{name}: tuning {', '.join(paths)} ({cfg.steps} steps)...", flush=True)
+        tuned, history = gradient_descent(arm, start, ref, t1, paths, cfg.steps, cfg.learning_rate)
+        out["tuned"][name], out["history"][name] = tuned, history
+        res, trajs = {}, {}
+        for cond, plant, dist in (
+            ("nominal", arm, None),
+            ("noise", arm, noise),
+            ("uncertain", uncertain, None),
+        ):
+            trajs[cond], res[cond] = evaluate(arm, tuned, ref, t1, plant, dist)
+        rows = []
+        for k in sweep_keys:
+            k_p, k_n = jax.random.split(k)
+            sample_noise = gdsmc.noise_for_std(std, cfg.noise_sample_time, k_n)
+            rows.append(
+                evaluate(arm, tuned, ref, t1, arm.perturbed(k_p, cfg.uncertainty), sample_noise)[1]
+            )
+        out["sweep"][name] = {m: np.array([r[m] for r in rows]) for m in (*METRICS, "ok")}
+        out["results"][name], out["trajs"][name] = res, trajs
+        out["timings"][name] = time.perf_counter() - t
+        print(f"  {out['timings'][name]:.1f} s; J/J0 {history[-1]:.3f}", flush=True)
+    return out
+
+
+# --- artifacts ---------------------------------------------------------------------------------
+
+
+def _fmt(x, digits=3):
+    return "—" if x is None or x != x else f"{x:.{digits}g}"
+
+
+def results_markdown(cfg: Config, out: dict) -> str:
+    n = cfg.sweep
+    lines = [
+        "# The SMC family on the step test",
+        "",
+        f"{out['t1']:g} s step test; every controller tuned by {cfg.steps} Adam steps with exact "
+        f"gradients on the certain arm, then: nominal, {100 * cfg.noise_level:g}% input noise, "
+        f"a ±{100 * cfg.uncertainty:g}% arm; Monte-Carlo: {n} perturbed arms with fresh noise.",
+        "",
+        "| controller | condition | RMS error | overshoot % | settling [s] | chattering "
+        "[N/s] | effort [N² s] | J/J0 tuned |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name in FAMILIES:
+        for cond in CONDITIONS:
+            r = out["results"][name][cond]
+            if not r["ok"]:
+                lines.append(f"| {name} | {cond} | failed | | | | | |")
+                continue
+            lines.append(
+                f"| {name} | {cond} | {_fmt(r['rms_error'])} | {_fmt(r['overshoot_pct'])} | "
+                f"{_fmt(r['settling_time'])} | {_fmt(r['chattering_index'])} | "
+                f"{_fmt(r['control_effort'])} | "
+                f"{_fmt(out['history'][name][-1]) if cond == 'nominal' else ''} |"
+            )
+    lines += [
+        "",
+        f"Monte-Carlo sweep ({n} samples): median [5th, 95th percentile] over the ok samples.",
+        "",
+        "| controller | failures | RMS error | chattering [N/s] | overshoot % |",
+        "|---|---|---|---|---|",
+    ]
+    for name in FAMILIES:
+        s = out["sweep"][name]
+        ok = s["ok"].astype(bool)
+
+        def pct(m, s=s, ok=ok):
+            x = s[m][ok]
+            if x.size == 0:
+                return "—"
+            import numpy as np
+
+            lo, mid, hi = np.percentile(x, [5, 50, 95])
+            return f"{_fmt(mid)} [{_fmt(lo)}, {_fmt(hi)}]"
+
+        lines.append(
+            f"| {name} | {int((~ok).sum())} / {ok.size} | {pct('rms_error')} | "
+            f"{pct('chattering_index')} | {pct('overshoot_pct')} |"
+        )
+    lines += ["", "Tuned parameters (per coordinate s1 s2 s3 θ1 θ2 θ3):", ""]
+    for name in FAMILIES:
+        lines.append(f"- {name}: " + "; ".join(f"{k} {v}" for k, v in _gains(out, name).items()))
+    lines.append("")
+    return "\n".join(lines)
+
+
+def _gains(out, name):
+    import numpy as np
+
+    import gdsmc
+
+    ctrl = out["tuned"][name]
+    g = {}
+    for part in ("surface", "reaching"):
+        for field, v in gdsmc.surfaces.array_fields(getattr(ctrl, part)).items():
+            g[f"{part}.{field}"] = np.array2string(np.asarray(v), precision=3, separator=" ")
+    return g
+
+
+def figures(out, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    colors = dict(zip(FAMILIES, plt.get_cmap("tab10").colors, strict=False))
+    labels = ("e s1 [m]", "e s2 [m]", "e s3 [m]", "e θ1 [rad]", "e θ2 [rad]", "e θ3 [rad]")
+
+    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharex=True, constrained_layout=True)
+    fig.suptitle("Tracking error after tuning, nominal arm (the 2 cm / 0.2 rad step at t = 0)")
+    for name in FAMILIES:
+        tr = out["trajs"][name]["nominal"]
+        ts, e = np.asarray(tr.ts), np.asarray(tr.e)
+        for j, ax in enumerate(axes.ravel()):
+            ax.plot(ts, e[:, j], lw=1.1, color=colors[name], label=name)
+    for j, ax in enumerate(axes.ravel()):
+        ax.set_ylabel(labels[j])
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_xlim(0, min(out["t1"], 2.0))
+    for ax in axes[1]:
+        ax.set_xlabel("time [s]")
+    axes[0, 0].legend(fontsize=8)
+    fig.savefig(path("tracking.png"), dpi=110)
+    plt.close(fig)
+
+    # Control signals under noise: actuator F13 (module 3, whose θ3 is the most sensitive),
+    # the whole run and a 0.1 s zoom where the chattering shows.
+    fig, (full, zoom) = plt.subplots(1, 2, figsize=(13, 4.2), constrained_layout=True)
+    fig.suptitle(f"Actuator F13 under {100 * out['noise_level']:g}% input noise")
+    t_zoom = (0.5 * out["t1"], 0.5 * out["t1"] + 0.1)
+    for name in FAMILIES:
+        tr = out["trajs"][name]["noise"]
+        ts, F = np.asarray(tr.ts), np.asarray(tr.F)[:, 4]
+        full.plot(ts, F, lw=0.7, color=colors[name], label=name)
+        sel = (ts >= t_zoom[0]) & (ts <= t_zoom[1])
+        zoom.plot(ts[sel], F[sel], ".-", ms=2, lw=0.8, color=colors[name])
+    full.axvspan(*t_zoom, color="0.85")
+    full.set_xlabel("time [s]")
+    full.set_ylabel("F13 [N]")
+    full.legend(fontsize=7, ncol=2)
+    zoom.set_xlabel("time [s] (zoom, saved samples)")
+    fig.savefig(path("control.png"), dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.5), constrained_layout=True)
+    fig.suptitle(f"Monte-Carlo sweep: {out['n_sweep']} perturbed arms with fresh noise")
+    for ax, metric, label in (
+        (axes[0], "rms_error", "RMS error [m, rad]"),
+        (axes[1], "chattering_index", "chattering index [N/s]"),
+    ):
+        data = [out["sweep"][n][metric][out["sweep"][n]["ok"].astype(bool)] for n in FAMILIES]
+        ax.boxplot(data, whis=(5, 95))
+        ax.set_xticks(range(1, len(FAMILIES) + 1), [n.replace(" + ", "\n+ ") for n in FAMILIES])
+        ax.tick_params(axis="x", labelsize=7)
+        ax.set_ylabel(label)
+        ax.set_yscale("log")
+    fig.savefig(path("sweep_boxplots.png"), dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.2), constrained_layout=True)
+    for name in FAMILIES:
+        h = out["history"][name]
+        ax.plot(np.arange(h.size), h, ".-", color=colors[name], label=name)
+    ax.set_xlabel("accepted iteration")
+    ax.set_ylabel("J / J0")
+    ax.set_title("Tuning convergence (exact gradients, same budget)")
+    ax.legend(fontsize=7)
+    fig.savefig(path("convergence.png"), dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    t_start = time.perf_counter()
+    cfg = resolve(common.load_config(Config, sys.argv[1:] if argv is None else argv))
+    out_dir = common.resolve_out(cfg.output, "compare")
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    if cfg.output.cache:
+        common.enable_compilation_cache()
+
+    run_dir = common.RunDir(out_dir)
+    try:
+        out = run(cfg)
+        out["noise_level"], out["n_sweep"] = cfg.noise_level, cfg.sweep
+        figures(out, run_dir.path)
+        metrics = {
+            "results": out["results"],
+            "sweep": out["sweep"],
+            "tuning": {n: out["history"][n] for n in FAMILIES},
+            "tuned": {n: _gains(out, n) for n in FAMILIES},
+            "timings": out["timings"],
+        }
+        run_dir.write_json("config.json", {"config": cfg, "versions": common.versions()})
+        run_dir.write_json("metrics.json", metrics)
+        run_dir.path("results.md").write_text(results_markdown(cfg, out))
+        run_dir.commit()
+    except BaseException:
+        run_dir.abort()
+        raise
+    print(results_markdown(cfg, out))
+    print(f"total {time.perf_counter() - t_start:.1f} s; wrote {out_dir}/")
+    out["out_dir"] = out_dir
+    return out
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (ValueError, FileExistsError) as err:
+        raise SystemExit(f"error: {err}") from None
