@@ -50,8 +50,11 @@ class Config:
     """noise sample time [s]"""
     uncertainty: float = 0.2
     """relative half-width of the arm perturbation (uncertain condition and sweep)"""
-    sweep: int = 100
+    sweep: int = 30
     """Monte-Carlo samples per controller (perturbed arm and fresh noise each)"""
+    save_dt: float = 0.001
+    """save grid of the evaluation runs [s] (the chattering index depends on it: 1 ms
+    resolves the noise's 5 ms samples)"""
     seed: int = 0
     """PRNG seed (noise, perturbed arms)"""
     quick: bool = False
@@ -74,6 +77,7 @@ def resolve(cfg: Config) -> Config:
     finite_positive("noise_sample_time", cfg.noise_sample_time)
     check(0 <= cfg.uncertainty < 1, "uncertainty", cfg.uncertainty, "must be in [0, 1)")
     check(cfg.sweep >= 1, "sweep", cfg.sweep, "must be >= 1")
+    finite_positive("save_dt", cfg.save_dt)
     return cfg
 
 
@@ -180,19 +184,14 @@ def _maps(ctrl, paths):
     return maps
 
 
-def gradient_descent(arm, ctrl, ref, t1, paths, steps, learning_rate):
-    """Adam on J(θ)/J(θ0) with the exact gradient (forward mode through the solve), θ
-    the parameters at `paths` (broadcast to one per coordinate), in log space, or logit
-    space for a bounded one. Returns the best controller and the cost history.
-
-    A stand-in for `gdsmc.tune` with dotted paths (the tuning issue) until it lands; a
-    step whose solve fails is halved and retried, as `tune` does."""
+def exact_gradient(arm, ctrl, ref, t1, paths):
+    """The cost J(θ) of θ, the parameters at `paths` (broadcast to one per coordinate) in
+    log space (logit space for a bounded one), with its exact gradient: forward mode
+    through the solve, one tangent per parameter. Returns (value_and_grad, θ0, build)."""
     import diffrax
     import equinox as eqx
     import jax
     import jax.numpy as jnp
-    import numpy as np
-    import optax
 
     import gdsmc
 
@@ -222,11 +221,24 @@ def gradient_descent(arm, ctrl, ref, t1, paths, steps, learning_rate):
         value, tangents = jax.vmap(lambda t: jax.jvp(J, (theta,), (t,)), out_axes=(None, 0))(basis)
         return value, tangents.reshape(theta.shape)
 
+    return value_and_grad, theta0, build
+
+
+def gradient_descent(arm, ctrl, ref, t1, paths, steps, learning_rate):
+    """Adam on J(θ)/J(θ0) with the exact gradient (`exact_gradient`). Returns the best
+    controller and the accepted costs J.
+
+    A stand-in for `gdsmc.tune` with dotted paths (the tuning issue) until it lands; a
+    step whose solve fails is halved and retried, as `tune` does."""
+    import numpy as np
+    import optax
+
+    value_and_grad, theta, build = exact_gradient(arm, ctrl, ref, t1, paths)
     opt = optax.adam(learning_rate)
-    theta, state = theta0, opt.init(theta0)
+    state = opt.init(theta)
     j0, g = value_and_grad(theta)
     j0 = float(j0)
-    history, best = [1.0], (j0, theta)
+    history, best = [j0], (j0, theta)
     scale = 1.0
     for _ in range(steps):
         updates, new_state = opt.update(g / j0, state)
@@ -238,7 +250,7 @@ def gradient_descent(arm, ctrl, ref, t1, paths, steps, learning_rate):
                 break
             continue
         theta, state, g = trial, new_state, g_trial
-        history.append(float(j) / j0)
+        history.append(float(j))
         if float(j) < best[0]:
             best = (float(j), theta)
     return build(best[1]), np.asarray(history)
@@ -257,13 +269,14 @@ METRICS = (
 )
 
 
-def evaluate(arm, ctrl, ref, t1, plant, disturbance):
+def evaluate(arm, ctrl, ref, t1, plant, disturbance, ts):
     """One run (the controller's model is always the nominal arm, so the certain, the
     uncertain and the sweep runs share one compiled program per solver)."""
-
     import gdsmc
 
-    traj = gdsmc.simulate(plant, ctrl, ref, t1, model=arm, disturbance=disturbance, throw=False)
+    traj = gdsmc.simulate(
+        plant, ctrl, ref, t1, model=arm, disturbance=disturbance, ts=ts, throw=False
+    )
     m = gdsmc.metrics.summary(traj, ref)
     row = {k: float(m[k]) if bool(traj.ok) else float("nan") for k in METRICS}
     row["ok"] = bool(traj.ok)
@@ -292,6 +305,7 @@ def run(cfg: Config) -> dict:
     noise = gdsmc.noise_for_std(std, cfg.noise_sample_time, k_noise)
     uncertain = arm.perturbed(k_arm, cfg.uncertainty)
     sweep_keys = jax.random.split(k_sweep, cfg.sweep)
+    ts = np.linspace(0.0, t1, int(round(t1 / cfg.save_dt)) + 1)
 
     out = {"ref": ref, "t1": t1, "tuned": {}, "history": {}, "results": {}, "trajs": {}}
     out["sweep"], out["timings"] = {}, {}
@@ -307,18 +321,17 @@ def run(cfg: Config) -> dict:
             ("noise", arm, noise),
             ("uncertain", uncertain, None),
         ):
-            trajs[cond], res[cond] = evaluate(arm, tuned, ref, t1, plant, dist)
+            trajs[cond], res[cond] = evaluate(arm, tuned, ref, t1, plant, dist, ts)
         rows = []
         for k in sweep_keys:
             k_p, k_n = jax.random.split(k)
             sample_noise = gdsmc.noise_for_std(std, cfg.noise_sample_time, k_n)
-            rows.append(
-                evaluate(arm, tuned, ref, t1, arm.perturbed(k_p, cfg.uncertainty), sample_noise)[1]
-            )
+            plant = arm.perturbed(k_p, cfg.uncertainty)
+            rows.append(evaluate(arm, tuned, ref, t1, plant, sample_noise, ts)[1])
         out["sweep"][name] = {m: np.array([r[m] for r in rows]) for m in (*METRICS, "ok")}
         out["results"][name], out["trajs"][name] = res, trajs
         out["timings"][name] = time.perf_counter() - t
-        print(f"  {out['timings'][name]:.1f} s; J/J0 {history[-1]:.3f}", flush=True)
+        print(f"  {out['timings'][name]:.1f} s; J/J0 {history.min() / history[0]:.3f}", flush=True)
     return out
 
 
@@ -326,7 +339,9 @@ def run(cfg: Config) -> dict:
 
 
 def _fmt(x, digits=3):
-    return "—" if x is None or x != x else f"{x:.{digits}g}"
+    if x is None or x != x:
+        return "—"
+    return "0" if abs(x) < 1e-6 else f"{x:.{digits}g}"
 
 
 def results_markdown(cfg: Config, out: dict) -> str:
@@ -352,7 +367,7 @@ def results_markdown(cfg: Config, out: dict) -> str:
                 f"| {name} | {cond} | {_fmt(r['rms_error'])} | {_fmt(r['overshoot_pct'])} | "
                 f"{_fmt(r['settling_time'])} | {_fmt(r['chattering_index'])} | "
                 f"{_fmt(r['control_effort'])} | "
-                f"{_fmt(out['history'][name][-1]) if cond == 'nominal' else ''} |"
+                f"{_fmt(_ratio(out['history'][name])) if cond == 'nominal' else ''} |"
             )
     lines += [
         "",
@@ -383,6 +398,10 @@ def results_markdown(cfg: Config, out: dict) -> str:
         lines.append(f"- {name}: " + "; ".join(f"{k} {v}" for k, v in _gains(out, name).items()))
     lines.append("")
     return "\n".join(lines)
+
+
+def _ratio(history):
+    return history.min() / history[0]
 
 
 def _gains(out, name):
@@ -425,22 +444,31 @@ def figures(out, path):
     fig.savefig(path("tracking.png"), dpi=110)
     plt.close(fig)
 
-    # Control signals under noise: actuator F13 (module 3, whose θ3 is the most sensitive),
-    # the whole run and a 0.1 s zoom where the chattering shows.
-    fig, (full, zoom) = plt.subplots(1, 2, figsize=(13, 4.2), constrained_layout=True)
-    fig.suptitle(f"Actuator F13 under {100 * out['noise_level']:g}% input noise")
+    # Control signals: actuator F13 (module 3, whose θ3 is the most sensitive) without
+    # noise over the first second, under noise, and a 0.1 s zoom on the saved samples.
+    fig, (clean, full, zoom) = plt.subplots(
+        1, 3, figsize=(15, 4.2), constrained_layout=True, gridspec_kw={"width_ratios": [1, 1.3, 1]}
+    )
+    fig.suptitle(f"Actuator F13: nominal, and under {100 * out['noise_level']:g}% input noise")
     t_zoom = (0.5 * out["t1"], 0.5 * out["t1"] + 0.1)
     for name in FAMILIES:
+        tr = out["trajs"][name]["nominal"]
+        ts, F = np.asarray(tr.ts), np.asarray(tr.F)[:, 4]
+        sel = ts <= 1.0
+        clean.plot(ts[sel], F[sel], lw=1.0, color=colors[name], label=name)
         tr = out["trajs"][name]["noise"]
         ts, F = np.asarray(tr.ts), np.asarray(tr.F)[:, 4]
-        full.plot(ts, F, lw=0.7, color=colors[name], label=name)
+        full.plot(ts, F, lw=0.5, color=colors[name], label=name)
         sel = (ts >= t_zoom[0]) & (ts <= t_zoom[1])
         zoom.plot(ts[sel], F[sel], ".-", ms=2, lw=0.8, color=colors[name])
-    full.axvspan(*t_zoom, color="0.85")
-    full.set_xlabel("time [s]")
-    full.set_ylabel("F13 [N]")
-    full.legend(fontsize=7, ncol=2)
-    zoom.set_xlabel("time [s] (zoom, saved samples)")
+    clean.set_title("nominal, first second", fontsize=9)
+    full.set_title("40% input noise", fontsize=9)
+    zoom.set_title("noise, zoom (saved samples)", fontsize=9)
+    full.axvspan(*t_zoom, color="0.8")
+    clean.set_ylabel("F13 [N]")
+    for ax in (clean, full, zoom):
+        ax.set_xlabel("time [s]")
+    clean.legend(fontsize=7)
     fig.savefig(path("control.png"), dpi=110)
     plt.close(fig)
 
@@ -462,9 +490,11 @@ def figures(out, path):
     fig, ax = plt.subplots(figsize=(6.5, 4.2), constrained_layout=True)
     for name in FAMILIES:
         h = out["history"][name]
-        ax.plot(np.arange(h.size), h, ".-", color=colors[name], label=name)
+        style = "--" if name == "PID-SMC" else "-"
+        ax.plot(np.arange(h.size), h, ".", ls=style, color=colors[name], label=name)
     ax.set_xlabel("accepted iteration")
-    ax.set_ylabel("J / J0")
+    ax.set_ylabel("cost J (TrackingCost)")
+    ax.set_yscale("log")
     ax.set_title("Tuning convergence (exact gradients, same budget)")
     ax.legend(fontsize=7)
     fig.savefig(path("convergence.png"), dpi=110)

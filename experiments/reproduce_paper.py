@@ -208,7 +208,7 @@ def gains(ctrl) -> dict:
         "lam": np.asarray(ctrl.lam),
         "K": np.asarray(ctrl.K),
         "phi": np.asarray(ctrl.phi),
-        "surface": ctrl.surface,
+        "surface": type(ctrl.surface).__name__,
         "switching": ctrl.switching,
     }
 

@@ -252,7 +252,8 @@ def test_tune_history_and_gains(tuned):
     np.testing.assert_allclose(h["K"][0], K_WORKING / 10, rtol=1e-15)
     np.testing.assert_array_equal(np.asarray(r.controller.lam), h["lam"][-1])
     np.testing.assert_array_equal(np.asarray(r.controller.K), h["K"][-1])
-    assert r.controller.surface == POOR.surface and r.controller.switching == POOR.switching
+    assert type(r.controller.surface) is type(POOR.surface)
+    assert r.controller.switching == POOR.switching
     np.testing.assert_array_equal(r.controller.phi, POOR.phi)
     for name in ("lam", "K"):
         assert np.all(np.isfinite(h[name])) and np.all(h[name] > 0)
