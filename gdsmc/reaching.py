@@ -51,11 +51,12 @@ def smooth_abs_power(S, power, eps):
 
 
 class AbstractReaching(AbstractParametrised):
-    """A reaching law r(S, state), per coordinate, with a boundary layer `phi` and a
-    `switching` function (fields every built-in law has).
+    """A reaching law r(S, state), per coordinate.
 
     Implement `force`; a law with memory also overrides `init_state` and
-    `state_derivative` (a pytree of (n,) arrays).
+    `state_derivative` (a pytree of (n,) arrays). `sw` needs the fields `phi` and
+    `switching`, which every built-in law has (a `switching` field is checked at
+    construction).
     """
 
     # Every built-in law has the fields `phi` and `switching` (not declared here as
@@ -63,7 +64,9 @@ class AbstractReaching(AbstractParametrised):
     # the defaulted `switching` before the gains).
 
     def __check_init__(self):
-        check_choice(type(self).__name__, "switching", self.switching, SWITCHINGS)
+        switching = getattr(self, "switching", None)  # a law of your own may have none
+        if switching is not None:
+            check_choice(type(self).__name__, "switching", switching, SWITCHINGS)
 
     def sw(self, S) -> Float[Array, " n"]:
         """sw(S/φ)."""

@@ -345,7 +345,8 @@ def simulate(
     - `disturbance`: d(t), added to the generalized forces at the plant input, e.g.
       `BandLimitedWhiteNoise` or `relative_noise(...)`.
     - `measurement`: n(t), added to the q the controller sees.
-    - `q0`: the initial configuration (at rest, z = 0); default `reference.q0`.
+    - `q0`: the initial configuration (at rest, z = 0, the controller's state
+      `controller.init_state(n)`); default `reference.q0`.
     - `ts`: the save grid in [0, t1]; default 1001 uniform points (for `FixedStep`, every
       step).
     - `solver`: a diffrax solver (adaptive, with a PID step-size controller at `rtol`,

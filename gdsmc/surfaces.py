@@ -84,9 +84,10 @@ def check_coordinates(module, n: int) -> None:
     (shape () or (n,)): the law would otherwise fail inside compilation."""
     for name, v in array_fields(module).items():
         if np.shape(v) not in ((), (n,)):
+            value = "" if is_traced(v) else f": {np.asarray(v).tolist()}"
             raise ValueError(
                 f"{type(module).__name__}.{name} must be a scalar or one value per coordinate "
-                f"(shape ({n},)), got shape {np.shape(v)}: {np.asarray(v).tolist()}"
+                f"(shape ({n},)), got shape {np.shape(v)}{value}"
             )
 
 
