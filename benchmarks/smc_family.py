@@ -4,9 +4,10 @@ at their hand-picked gains).
 
     python benchmarks/smc_family.py [--t1 10] [--repeats 5] [--out benchmarks/smc_family.json]
 
-Forward: `gdsmc.simulate` with the default solver (Rodas5P), rtol 1e-6. Gradient: the
-experiment's exact gradient, forward mode through the solve with one tangent per tuned
-parameter per coordinate (the paper SMC: λ, K, 12 tangents), in one program. Medians over
+Forward: `gdsmc.simulate` with the default solver (Rodas5P), rtol 1e-6. Gradient:
+`gdsmc.Objective(..., tunable=<the experiment's paths>).value_and_grad`, what `gdsmc.tune`
+calls each step: forward mode, one tangent per tuned parameter per coordinate (the paper
+SMC: λ, K, 12 tangents), in `workers` groups side by side. Medians over
 `repeats` calls after a compiling call; ratio = paper SMC time / family time (> 1: the
 family is faster; the target is ≥ 0.5, within 2x).
 """
@@ -53,19 +54,23 @@ def measure(t1: float, repeats: int) -> dict:
     for name, (ctrl, paths) in cc.families().items():
         steps = int(gdsmc.simulate(arm, ctrl, ref, t1).stats["num_steps"])
         forward, fwd_all = _median_time(lambda c=ctrl: gdsmc.simulate(arm, c, ref, t1).q, repeats)
-        vg, theta0, _ = cc.exact_gradient(arm, ctrl, ref, t1, paths)
-        gradient, grad_all = _median_time(lambda vg=vg, th=theta0: vg(th), repeats)
+        objective = gdsmc.Objective(arm, ctrl, ref, t1, tunable=paths)
+        params = objective.params
+        tangents = sum(int(v.size) for v in params.values())
+        gradient, grad_all = _median_time(
+            lambda o=objective, p=params: o.value_and_grad(p)[1], repeats
+        )
         out[name] = {
             "forward_s": forward,
             "gradient_s": gradient,
             "forward_all_s": fwd_all,
             "gradient_all_s": grad_all,
-            "tangents": int(theta0.size),
+            "tangents": tangents,
             "steps": steps,
         }
         print(
             f"{name:34s} forward {1e3 * forward:7.1f} ms ({steps} steps)  gradient "
-            f"{1e3 * gradient:7.1f} ms ({theta0.size} tangents)",
+            f"{1e3 * gradient:7.1f} ms ({tangents} tangents)",
             flush=True,
         )
     return out

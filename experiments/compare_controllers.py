@@ -41,9 +41,7 @@ class Config:
     reference: ReferenceConfig = ReferenceConfig()
     output: OutputConfig = OutputConfig()
     steps: int = 30
-    """gradient-descent iterations per controller"""
-    learning_rate: float = 0.3
-    """Adam step on J/J0 in the log (or logit) parameters"""
+    """gradient-descent iterations per controller (gdsmc.tune's default step rule)"""
     noise_level: float = 0.4
     """input noise: std per channel = level × RMS of the paper SMC's nominal u"""
     noise_sample_time: float = 0.005
@@ -72,7 +70,6 @@ def resolve(cfg: Config) -> Config:
         )
     finite_positive("reference.t1", cfg.reference.t1)
     check(cfg.steps >= 0, "steps", cfg.steps, "must be >= 0")
-    finite_positive("learning_rate", cfg.learning_rate)
     check(cfg.noise_level >= 0, "noise_level", cfg.noise_level, "must be >= 0")
     finite_positive("noise_sample_time", cfg.noise_sample_time)
     check(0 <= cfg.uncertainty < 1, "uncertainty", cfg.uncertainty, "must be in [0, 1)")
@@ -146,116 +143,6 @@ def families():
     }
 
 
-# --- gradient descent on dotted parameter paths ----------------------------------------------
-
-
-def _leaf(ctrl, path):
-    obj = ctrl
-    for part in path.split("."):
-        obj = getattr(obj, part)
-    return obj
-
-
-def _owner(ctrl, path):
-    """The module that declares the parameter (for its `intervals`)."""
-    head, _, _ = path.rpartition(".")
-    return _leaf(ctrl, head) if head else ctrl.surface if path == "lam" else ctrl.reaching
-
-
-def _maps(ctrl, paths):
-    """Per path, (to unconstrained, from unconstrained): log for a positive parameter,
-    a scaled logit for one declared inside an open interval (lo, hi)."""
-    import jax
-    import jax.numpy as jnp
-
-    maps = []
-    for p in paths:
-        lo_hi = _owner(ctrl, p).intervals.get(p.rpartition(".")[2])
-        if lo_hi is None:
-            maps.append((jnp.log, jnp.exp))
-        else:
-            lo, hi = lo_hi
-            maps.append(
-                (
-                    lambda x, lo=lo, hi=hi: jnp.log((x - lo) / (hi - x)),
-                    lambda u, lo=lo, hi=hi: lo + (hi - lo) * jax.nn.sigmoid(u),
-                )
-            )
-    return maps
-
-
-def exact_gradient(arm, ctrl, ref, t1, paths):
-    """The cost J(θ) of θ, the parameters at `paths` (broadcast to one per coordinate) in
-    log space (logit space for a bounded one), with its exact gradient: forward mode
-    through the solve, one tangent per parameter. Returns (value_and_grad, θ0, build)."""
-    import diffrax
-    import equinox as eqx
-    import jax
-    import jax.numpy as jnp
-
-    import gdsmc
-
-    n = ref.q0.shape[0]
-    maps = _maps(ctrl, paths)
-    ctrl = eqx.tree_at(
-        lambda c: [_leaf(c, p) for p in paths],
-        ctrl,
-        [jnp.broadcast_to(_leaf(ctrl, p), (n,)) for p in paths],
-    )
-    theta0 = jnp.stack([to(_leaf(ctrl, p)) for p, (to, _) in zip(paths, maps, strict=True)])
-    cost = gdsmc.TrackingCost()
-
-    def build(theta):
-        values = [back(theta[i]) for i, (_, back) in enumerate(maps)]
-        return eqx.tree_at(lambda c: [_leaf(c, p) for p in paths], ctrl, values)
-
-    def J(theta):
-        traj = gdsmc.simulate(
-            arm, build(theta), ref, t1, adjoint=diffrax.ForwardMode(), throw=False
-        )
-        return jnp.where(traj.ok, cost(traj, ref), jnp.inf)
-
-    @jax.jit
-    def value_and_grad(theta):
-        basis = jnp.eye(theta.size, dtype=theta.dtype).reshape(-1, *theta.shape)
-        value, tangents = jax.vmap(lambda t: jax.jvp(J, (theta,), (t,)), out_axes=(None, 0))(basis)
-        return value, tangents.reshape(theta.shape)
-
-    return value_and_grad, theta0, build
-
-
-def gradient_descent(arm, ctrl, ref, t1, paths, steps, learning_rate):
-    """Adam on J(θ)/J(θ0) with the exact gradient (`exact_gradient`). Returns the best
-    controller and the accepted costs J.
-
-    A stand-in for `gdsmc.tune` with dotted paths (the tuning issue) until it lands; a
-    step whose solve fails is halved and retried, as `tune` does."""
-    import numpy as np
-    import optax
-
-    value_and_grad, theta, build = exact_gradient(arm, ctrl, ref, t1, paths)
-    opt = optax.adam(learning_rate)
-    state = opt.init(theta)
-    j0, g = value_and_grad(theta)
-    j0 = float(j0)
-    history, best = [j0], (j0, theta)
-    scale = 1.0
-    for _ in range(steps):
-        updates, new_state = opt.update(g / j0, state)
-        trial = theta + scale * updates
-        j, g_trial = value_and_grad(trial)
-        if not np.isfinite(float(j)) or not np.all(np.isfinite(np.asarray(g_trial))):
-            scale /= 2
-            if scale < 1 / 64:
-                break
-            continue
-        theta, state, g = trial, new_state, g_trial
-        history.append(float(j))
-        if float(j) < best[0]:
-            best = (float(j), theta)
-    return build(best[1]), np.asarray(history)
-
-
 # --- evaluation ------------------------------------------------------------------------------
 
 METRICS = (
@@ -313,7 +200,8 @@ def run(cfg: Config) -> dict:
         t = time.perf_counter()
         start, paths = fams[name]
         print(f"{name}: tuning {', '.join(paths)} ({cfg.steps} steps)...", flush=True)
-        tuned, history = gradient_descent(arm, start, ref, t1, paths, cfg.steps, cfg.learning_rate)
+        result = gdsmc.tune(arm, start, ref, t1, tunable=paths, steps=cfg.steps, progress=False)
+        tuned, history = result.best, np.asarray(result.history["cost"])
         out["tuned"][name], out["history"][name] = tuned, history
         res, trajs = {}, {}
         for cond, plant, dist in (
@@ -349,9 +237,10 @@ def results_markdown(cfg: Config, out: dict) -> str:
     lines = [
         "# The SMC family on the step test",
         "",
-        f"{out['t1']:g} s step test; every controller tuned by {cfg.steps} Adam steps with exact "
-        f"gradients on the certain arm, then: nominal, {100 * cfg.noise_level:g}% input noise, "
-        f"a ±{100 * cfg.uncertainty:g}% arm; Monte-Carlo: {n} perturbed arms with fresh noise.",
+        f"{out['t1']:g} s step test; every controller tuned by {cfg.steps} steps of "
+        "`gdsmc.tune` (its default step rule, exact forward-mode gradients) on the certain "
+        f"arm, then: nominal, {100 * cfg.noise_level:g}% input noise, a "
+        f"±{100 * cfg.uncertainty:g}% arm; Monte-Carlo: {n} perturbed arms with fresh noise.",
         "",
         "| controller | condition | RMS error | overshoot % | settling [s] | chattering "
         "[N/s] | effort [N² s] | J/J0 tuned |",

@@ -1,13 +1,13 @@
 """experiments/compare_controllers.py without running it: the config is refused before
-anything compiles, and the tuning map keeps every parameter inside its declared range.
+anything compiles, and every family's tuned parameters are valid `gdsmc.tune` paths.
 (A full run takes minutes: its numbers are in README.md and its own run directory.)"""
 
 import pathlib
 import sys
 
-import jax.numpy as jnp
-import numpy as np
 import pytest
+
+import gdsmc
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
 import compare_controllers as cc  # noqa: E402
@@ -35,15 +35,11 @@ def test_quick_shrinks_the_protocol():
     assert cfg.reference.t1 == 2.0 and cfg.steps == 4 and cfg.sweep == 6
 
 
-def test_every_tuned_parameter_maps_into_its_range():
-    """Log for positive parameters, a scaled logit for bounded ones: any unconstrained
-    value maps back inside, and the map inverts."""
+def test_every_family_is_tunable_at_its_hand_picked_gains():
+    """Each tuned path exists, is a floating array and lies inside its domain (what
+    `gdsmc.tune` checks before compiling), and bounded ones declare their interval."""
     for name, (ctrl, paths) in cc.families().items():
-        for path, (to, back) in zip(paths, cc._maps(ctrl, paths), strict=True):
-            owner = cc._owner(ctrl, path)
-            lo, hi = owner.intervals.get(path.rpartition(".")[2], (0.0, np.inf))
-            x = cc._leaf(ctrl, path)
-            np.testing.assert_allclose(back(to(x)), x, rtol=1e-12, err_msg=f"{name} {path}")
-            for u in (-30.0, -1.0, 0.0, 1.0, 30.0):
-                y = np.asarray(back(jnp.asarray(u)))
-                assert lo <= y <= hi and np.isfinite(y), (name, path, u, y)
+        assert gdsmc.objective.check_tunable(name, ctrl, paths) == paths
+        for path in paths:
+            if path.endswith(("gamma", "rho")):
+                assert gdsmc.objective.interval(ctrl, path) is not None, (name, path)
