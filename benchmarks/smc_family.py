@@ -7,8 +7,9 @@ at their hand-picked gains).
 Forward: `gdsmc.simulate` with the default solver (Rodas5P), rtol 1e-6. Gradient:
 `gdsmc.Objective(..., tunable=<the experiment's paths>).value_and_grad`, what `gdsmc.tune`
 calls each step: forward mode, one tangent per tuned parameter per coordinate (the paper
-SMC: λ, K, 12 tangents), in `workers` groups side by side. Medians over
-`repeats` calls after a compiling call; ratio = paper SMC time / family time (> 1: the
+SMC: λ, K, 12 tangents), in `workers` groups side by side. Everything is compiled first,
+then the calls are timed interleaved. Medians over
+`repeats` calls; ratio = paper SMC time / family time (> 1: the
 family is faster; the target is ≥ 0.5, within 2x).
 """
 
@@ -28,19 +29,10 @@ HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "experiments"))
 
 
-def _median_time(fn, repeats):
-    import jax
-
-    jax.block_until_ready(fn())  # compile
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t)
-    return statistics.median(times), times
-
-
 def measure(t1: float, repeats: int) -> dict:
+    """Compile every family's forward solve and gradient first, then time them
+    interleaved (each repeat runs every family once), so that a load change on a shared
+    machine falls on all of them alike."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -50,27 +42,34 @@ def measure(t1: float, repeats: int) -> dict:
 
     arm = gdsmc.ContinuumArm()
     ref = gdsmc.default_step(arm)
-    out = {}
+    calls, out = {}, {}
     for name, (ctrl, paths) in cc.families().items():
-        steps = int(gdsmc.simulate(arm, ctrl, ref, t1).stats["num_steps"])
-        forward, fwd_all = _median_time(lambda c=ctrl: gdsmc.simulate(arm, c, ref, t1).q, repeats)
         objective = gdsmc.Objective(arm, ctrl, ref, t1, tunable=paths)
         params = objective.params
-        tangents = sum(int(v.size) for v in params.values())
-        gradient, grad_all = _median_time(
-            lambda o=objective, p=params: o.value_and_grad(p)[1], repeats
-        )
-        out[name] = {
-            "forward_s": forward,
-            "gradient_s": gradient,
-            "forward_all_s": fwd_all,
-            "gradient_all_s": grad_all,
-            "tangents": tangents,
-            "steps": steps,
+        calls[name] = {
+            "forward": lambda c=ctrl: gdsmc.simulate(arm, c, ref, t1).q,
+            "gradient": lambda o=objective, p=params: o.value_and_grad(p)[1],
         }
+        for fn in calls[name].values():  # compile
+            jax.block_until_ready(fn())
+        out[name] = {
+            "steps": int(gdsmc.simulate(arm, ctrl, ref, t1).stats["num_steps"]),
+            "tangents": sum(int(v.size) for v in params.values()),
+            "forward_all_s": [],
+            "gradient_all_s": [],
+        }
+    for _ in range(repeats):
+        for name, fns in calls.items():
+            for kind, fn in fns.items():
+                t = time.perf_counter()
+                jax.block_until_ready(fn())
+                out[name][f"{kind}_all_s"].append(time.perf_counter() - t)
+    for name, m in out.items():
+        m["forward_s"] = statistics.median(m["forward_all_s"])
+        m["gradient_s"] = statistics.median(m["gradient_all_s"])
         print(
-            f"{name:34s} forward {1e3 * forward:7.1f} ms ({steps} steps)  gradient "
-            f"{1e3 * gradient:7.1f} ms ({tangents} tangents)",
+            f"{name:34s} forward {1e3 * m['forward_s']:7.1f} ms ({m['steps']} steps)  "
+            f"gradient {1e3 * m['gradient_s']:7.1f} ms ({m['tangents']} tangents)",
             flush=True,
         )
     return out
