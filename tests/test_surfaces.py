@@ -101,7 +101,13 @@ def test_perfect_model_surface_dynamics_on_the_arm(name):
 
 
 @SETTINGS
-@given(x=st.floats(-3.0, 3.0), gamma=st.floats(0.1, 1.9), eps=st.floats(1e-3, 0.5))
+# |x| > 1e-100: below ~1e-154, x² underflows and sig(x; γ, 0) is computed from a rounded
+# (subnormal or zero) square
+@given(
+    x=st.floats(-3.0, 3.0).filter(lambda v: v == 0 or abs(v) > 1e-100),
+    gamma=st.floats(0.1, 1.9),
+    eps=st.floats(1e-3, 0.5),
+)
 def test_sig_is_the_smooth_signed_power(x, gamma, eps):
     np.testing.assert_allclose(
         float(sig(x, gamma, 0.0)), math.copysign(abs(x) ** gamma, x) if x else 0.0, rtol=1e-12
