@@ -30,6 +30,7 @@ from gdsmc import (
 from gdsmc.controllers import AbstractController
 from gdsmc.dynamics import solve_input
 from gdsmc.linalg import matvec
+from gdsmc.params import as_float_array
 
 ARM = gdsmc.ContinuumArm()
 REF = gdsmc.default_step(ARM)
@@ -42,9 +43,11 @@ class PaperSMC(AbstractController):
     """The old `SlidingModeController`, its law copied from the code before this family
     (string switches, one class): the reference the new form must reproduce."""
 
-    lam: jax.Array
-    K: jax.Array
-    phi: jax.Array
+    # arrays, as the old class's converter made them (a Python-float φ would be a
+    # compile-time constant, and XLA turns S / φ into S · (1/φ), one rounding off)
+    lam: jax.Array = eqx.field(converter=as_float_array)
+    K: jax.Array = eqx.field(converter=as_float_array)
+    phi: jax.Array = eqx.field(converter=as_float_array)
     surface: str = eqx.field(static=True, default="pd")
     switching: str = eqx.field(static=True, default="tanh")
 
@@ -111,9 +114,7 @@ def test_paper_law_through_the_new_form_is_the_old_law(case):
     gains = dict(lam=5.0, K=K_PAPER, phi=0.2, surface=spec["surface"])
     gains["switching"] = spec["switching"]
     new = gdsmc.simulate(plant, SlidingModeController(**gains), REF, spec["t1"], **kw)
-    old = gdsmc.simulate(
-        plant, PaperSMC(**{**gains, "lam": jnp.asarray(5.0)}), REF, spec["t1"], **kw
-    )
+    old = gdsmc.simulate(plant, PaperSMC(**gains), REF, spec["t1"], **kw)
     assert bool(new.ok) and bool(old.ok)
     assert np.abs(np.asarray(old.q) - np.asarray(REF.q0)).max() > 1e-3  # it moved
     for name in ("q", "qd", "z", "F", "u", "S", "e"):
