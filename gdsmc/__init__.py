@@ -8,6 +8,8 @@ from . import checkpoint as checkpoint
 from . import metrics as metrics
 from . import parallel as parallel
 from . import plants as plants
+from . import reaching as reaching
+from . import surfaces as surfaces
 from .conditions import Conditions as Conditions
 from .controllers import AbstractController as AbstractController
 from .controllers import ComputedTorqueController as ComputedTorqueController
@@ -22,6 +24,12 @@ from .dynamics import Plant as Plant
 from .dynamics import forward_dynamics as forward_dynamics
 from .objective import Objective as Objective
 from .params import ArmParams as ArmParams
+from .reaching import AbstractReaching as AbstractReaching
+from .reaching import AdaptiveRate as AdaptiveRate
+from .reaching import ConstantRate as ConstantRate
+from .reaching import ExponentialRate as ExponentialRate
+from .reaching import PowerRate as PowerRate
+from .reaching import SuperTwisting as SuperTwisting
 from .references import AbstractReference as AbstractReference
 from .references import Sinusoid as Sinusoid
 from .references import SmoothStep as SmoothStep
@@ -36,6 +44,12 @@ from .simulate import Trajectory as Trajectory
 from .simulate import default_solver as default_solver
 from .simulate import relative_noise as relative_noise
 from .simulate import simulate as simulate
+from .surfaces import AbstractSurface as AbstractSurface
+from .surfaces import FastTerminalSurface as FastTerminalSurface
+from .surfaces import LinearSurface as LinearSurface
+from .surfaces import NonsingularTerminalSurface as NonsingularTerminalSurface
+from .surfaces import PIDSurface as PIDSurface
+from .surfaces import TerminalSurface as TerminalSurface
 from .sweep import SweepResult as SweepResult
 from .sweep import sweep as sweep
 from .tune import TuneResult as TuneResult
