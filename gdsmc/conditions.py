@@ -28,6 +28,8 @@ from .disturbances import noise_for_std
 from .dynamics import Plant
 from .simulate import relative_noise, simulate
 
+DEFAULT_NOISE_SAMPLE_TIME = 0.005  # s: the noise sample time Ts when none is given
+
 
 class Conditions(eqx.Module):
     """What varies between Monte-Carlo samples, and how.
@@ -41,7 +43,7 @@ class Conditions(eqx.Module):
       generalized forces with per-channel std = level × RMS of u in the nominal
       undisturbed loop (`relative_noise`), held for `noise_sample_time` seconds, with its
       own key. The RMS is computed once (`calibrated`).
-    - `noise_sample_time`: Ts > 0 of the noise, seconds.
+    - `noise_sample_time`: Ts > 0 of the noise, seconds (default 0.005).
     - `sampler`: optional `key -> plant`, a traceable function (it runs under `vmap`) that
       replaces the built-in perturbation: any distribution of plants a user wants.
     - `noise_std`: the calibrated per-channel noise std; set by `calibrated`, not by hand.
@@ -53,7 +55,7 @@ class Conditions(eqx.Module):
 
     uncertainty: float = eqx.field(static=True, default=0.0)
     noise_level: float | None = eqx.field(static=True, default=None)
-    noise_sample_time: float = eqx.field(static=True, default=0.005)
+    noise_sample_time: float = eqx.field(static=True, default=DEFAULT_NOISE_SAMPLE_TIME)
     sampler: Callable[[PRNGKeyArray], Plant] | None = eqx.field(static=True, default=None)
     noise_std: Array | None = None
 
@@ -152,11 +154,7 @@ class Conditions(eqx.Module):
         perturbed, else None (the certain case); `disturbance_i` the sample's noise, else
         the caller's `disturbance`. Traceable: `i` may be a traced index under `vmap`.
         """
-        if self.noise_level is not None and disturbance is not None:
-            raise ValueError(
-                "Conditions.draw: a noise_level and an explicit disturbance were both "
-                "given: pass one, not both"
-            )
+        check_noise_or_disturbance("Conditions.draw", self.noise_level, disturbance)
         k_plant, k_noise = jax.random.split(jax.random.fold_in(key, i))
         if self.sampler is not None:
             plant_i = self.sampler(k_plant)
@@ -212,17 +210,28 @@ def as_conditions(
     conditions: Conditions | None,
     uncertainty: float = 0.0,
     noise_level: float | None = None,
-    noise_sample_time: float = 0.005,
+    noise_sample_time: float | None = None,
 ) -> Conditions:
     """`conditions`, or the `Conditions` the shorthand keywords describe (an error naming
-    `where` if both are given)."""
+    `where` if both are given); `noise_sample_time` None: the default 0.005 s."""
     if conditions is None:
-        return Conditions(float(uncertainty), noise_level, float(noise_sample_time))
+        ts = DEFAULT_NOISE_SAMPLE_TIME if noise_sample_time is None else noise_sample_time
+        return Conditions(float(uncertainty), noise_level, float(ts))
     if not isinstance(conditions, Conditions):
         raise ValueError(f"{where}: conditions must be a gdsmc.Conditions, got {conditions!r}")
-    if uncertainty or noise_level is not None or noise_sample_time != 0.005:
+    if uncertainty or noise_level is not None or noise_sample_time is not None:
         raise ValueError(
             f"{where}: pass either conditions= or the uncertainty/noise_level/"
             "noise_sample_time shorthands, not both"
         )
     return conditions
+
+
+def check_noise_or_disturbance(where: str, noise_level: float | None, disturbance) -> None:
+    """Refuse a `noise_level` together with an explicit `disturbance` (each sample's noise
+    would replace it): the one rule `Objective` checks early and `Conditions.draw` again."""
+    if noise_level is not None and disturbance is not None:
+        raise ValueError(
+            f"{where}: a noise_level and an explicit disturbance were both given: "
+            "pass one, not both"
+        )

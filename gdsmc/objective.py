@@ -34,7 +34,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 from jaxtyping import PRNGKeyArray
 
-from .conditions import Conditions
+from .conditions import Conditions, check_noise_or_disturbance
 from .cost import TrackingCost
 from .dynamics import Plant
 from .parallel import check_workers, default_workers, thread_map
@@ -301,8 +301,7 @@ class Objective:
         if not isinstance(conditions, Conditions):
             raise ValueError(f"{where}: conditions must be a gdsmc.Conditions, got {conditions!r}")
         conditions.check(plant, reference.q0)
-        if conditions.noise_level is not None and disturbance is not None:
-            raise ValueError(f"{where}: pass a noise_level or a disturbance, not both")
+        check_noise_or_disturbance(where, conditions.noise_level, disturbance)
         self.workers = default_workers() if workers is None else check_workers(where, workers)
         self.fd_step = float(fd_step)
         controller = _broadcast(controller, tunable, reference.q0.shape[0])

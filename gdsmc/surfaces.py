@@ -164,7 +164,17 @@ class PIDSurface(AbstractSurface):
         return qdd_d - lam * ed - (lam / 2) ** 2 * e
 
 
-class TerminalSurface(AbstractSurface):
+class AbstractTerminalSurface(AbstractSurface):
+    """What the terminal surfaces share, their parameter checks: the gain β > 0 and the
+    smoothing ε ≥ 0 of their signed power sig(·; p, ε), whose exponent lies in an open
+    interval (γ in (0, 1); `NonsingularTerminalSurface` declares its ρ in (1, 2))."""
+
+    positive: ClassVar = ("beta",)
+    nonneg: ClassVar = ("eps",)
+    intervals: ClassVar = {"gamma": (0.0, 1.0)}
+
+
+class TerminalSurface(AbstractTerminalSurface):
     """S = ė + β sig(e; γ, ε), 0 < γ < 1; a = q̈_d - β sig'(e) ė.
 
     On S = 0 (ε = 0) the error reaches zero in the finite time t* = |e0|^(1-γ) / (β(1-γ)).
@@ -177,9 +187,6 @@ class TerminalSurface(AbstractSurface):
     beta: Float[Array, "*n"] = eqx.field(converter=as_float_array)
     gamma: Float[Array, "*n"] = eqx.field(converter=as_float_array)
     eps: Float[Array, "*n"] = eqx.field(converter=as_float_array, default=DEFAULT_EPS)
-    positive: ClassVar = ("beta",)
-    nonneg: ClassVar = ("eps",)
-    intervals: ClassVar = {"gamma": (0.0, 1.0)}
 
     def value(self, e, ed, z):
         return ed + self.beta * sig(e, self.gamma, self.eps)
@@ -188,7 +195,7 @@ class TerminalSurface(AbstractSurface):
         return qdd_d - self.beta * sig_prime(e, self.gamma, self.eps) * ed
 
 
-class FastTerminalSurface(AbstractSurface):
+class FastTerminalSurface(AbstractTerminalSurface):
     """S = ė + λe + β sig(e; γ, ε), 0 < γ < 1; a = q̈_d - (λ + β sig'(e)) ė.
 
     The linear term dominates far from the target (fast approach), the power term near it
@@ -202,8 +209,6 @@ class FastTerminalSurface(AbstractSurface):
     gamma: Float[Array, "*n"] = eqx.field(converter=as_float_array)
     eps: Float[Array, "*n"] = eqx.field(converter=as_float_array, default=DEFAULT_EPS)
     positive: ClassVar = ("lam", "beta")
-    nonneg: ClassVar = ("eps",)
-    intervals: ClassVar = {"gamma": (0.0, 1.0)}
 
     def value(self, e, ed, z):
         return ed + self.lam * e + self.beta * sig(e, self.gamma, self.eps)
@@ -212,7 +217,7 @@ class FastTerminalSurface(AbstractSurface):
         return qdd_d - (self.lam + self.beta * sig_prime(e, self.gamma, self.eps)) * ed
 
 
-class NonsingularTerminalSurface(AbstractSurface):
+class NonsingularTerminalSurface(AbstractTerminalSurface):
     """S = e + sig(ė; ρ, ε)/β, 1 < ρ < 2; a = q̈_d - β ė / sig'(ė; ρ, ε).
 
     Finite-time like `TerminalSurface`, but its a stays bounded at e = 0 (ė / sig'(ė) ~
@@ -224,8 +229,6 @@ class NonsingularTerminalSurface(AbstractSurface):
     beta: Float[Array, "*n"] = eqx.field(converter=as_float_array)
     rho: Float[Array, "*n"] = eqx.field(converter=as_float_array)
     eps: Float[Array, "*n"] = eqx.field(converter=as_float_array, default=DEFAULT_EPS)
-    positive: ClassVar = ("beta",)
-    nonneg: ClassVar = ("eps",)
     intervals: ClassVar = {"rho": (1.0, 2.0)}
 
     def value(self, e, ed, z):

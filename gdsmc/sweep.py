@@ -146,7 +146,7 @@ def sweep(
     conditions: Conditions | None = None,
     uncertainty: float = 0.0,
     noise_level: float | None = None,
-    noise_sample_time: float = 0.005,
+    noise_sample_time: float | None = None,
     model: Plant | None = None,
     chunk: int | None = None,
     metrics: tuple[str, ...] | None = None,
@@ -169,8 +169,9 @@ def sweep(
       shorthands `uncertainty` (the plant's `perturbed(key, rel)`: for a `ContinuumArm`,
       m, I, k, c scaled by U[1-rel, 1+rel]), `noise_level` (band-limited input noise with
       std = level × RMS of u in the nominal undisturbed loop, `relative_noise`) and
-      `noise_sample_time` build one. With a perturbed plant the controller's model is the
-      nominal `plant` (the paper's partly uncertain arm) unless `model` is given.
+      `noise_sample_time` (default 0.005 s) build one. With a perturbed plant the
+      controller's model is the nominal `plant` (the paper's partly uncertain arm) unless
+      `model` is given.
     - `chunk`: samples per compiled batch (default 128, or fewer so that every worker
       gets one; rounded up to a multiple of the device count): memory is O(chunk), not
       O(n).

@@ -98,7 +98,7 @@ def tune(
     conditions: Conditions | None = None,
     uncertainty: float = 0.0,
     noise_level: float | None = None,
-    noise_sample_time: float = 0.005,
+    noise_sample_time: float | None = None,
     resample: bool = True,
     key: PRNGKeyArray | None = None,
     max_retries: int = 6,
@@ -126,8 +126,8 @@ def tune(
     - `steps`: iterations (accepted steps).
     - `bounds`: optional `{path: (low, high)}` box bounds on the parameters' values.
     - Robust tuning: `conditions` (a `gdsmc.Conditions`), or its shorthands `uncertainty`,
-      `noise_level`, `noise_sample_time`. Iteration k's batch is sample 0..batch-1 of
-      `conditions.draw(plant, fold_in(key, k), i)`: exactly the samples of
+      `noise_level`, `noise_sample_time` (default 0.005 s). Iteration k's batch is sample
+      0..batch-1 of `conditions.draw(plant, fold_in(key, k), i)`: exactly the samples of
       `sweep(..., n=batch, key=fold_in(key, k))`. `resample=False` uses k = 0 every
       iteration (sample-average approximation). `key` default `jax.random.key(0)`.
     - `max_retries`: a trial whose solve fails, whose cost or gradient is non-finite, or

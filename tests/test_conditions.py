@@ -148,6 +148,29 @@ def test_plant_without_perturbed_or_wrong_sampler_is_refused_before_compiling():
         )
 
 
+def test_shorthand_with_conditions_and_noise_with_disturbance_are_refused():
+    """A shorthand passed with conditions= is refused, the default sample time included when
+    it is given; without conditions= the shorthands' sample time is Conditions' default. A
+    noise_level with an explicit disturbance is refused by Objective (before the noise's
+    calibration compiles anything) and by Conditions.draw, in the same words."""
+    cond = gdsmc.Conditions(uncertainty=0.1)
+    for ts in (0.005, 0.01):
+        with pytest.raises(ValueError, match="sweep: pass either conditions= or"):
+            gdsmc.sweep(
+                CARTS, CTRL, REF, T1, n=2, key=jax.random.key(0), conditions=cond,
+                noise_sample_time=ts,
+            )  # fmt: skip
+    shorthand = gdsmc.conditions.as_conditions("sweep", None, noise_level=0.4)
+    assert shorthand.noise_sample_time == gdsmc.Conditions().noise_sample_time
+    noise = gdsmc.noise_for_std(jnp.array([0.3, 0.2]), 0.01, jax.random.key(1))
+    noisy = gdsmc.Conditions(noise_level=0.4)
+    words = "a noise_level and an explicit disturbance were both given: pass one, not both"
+    with pytest.raises(ValueError, match=f"^Objective: {words}$"):
+        gdsmc.Objective(CARTS, CTRL, REF, T1, conditions=noisy, disturbance=noise)
+    with pytest.raises(ValueError, match=f"^Conditions.draw: {words}$"):
+        noisy.draw(CARTS, jax.random.key(0), 0, disturbance=noise)
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [
