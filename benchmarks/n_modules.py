@@ -30,7 +30,6 @@ import json
 import pathlib
 import statistics
 import sys
-import time
 
 import jax
 
@@ -40,7 +39,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from problem import PHI, step_test, tune_gradient  # noqa: E402
-from records import record  # noqa: E402
+from records import record, timed  # noqa: E402
 
 import gdsmc  # noqa: E402
 
@@ -54,19 +53,6 @@ class GeneralArm(gdsmc.ContinuumArm):
 
 
 RHS_CALLS = 2000  # right-hand sides per timed loop: long enough that dispatch is noise
-
-
-def timed(fn, repeats):
-    """(first call seconds, median of `repeats` further calls, last result)."""
-    t = time.perf_counter()
-    out = jax.block_until_ready(fn())
-    first = time.perf_counter() - t
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t)
-    return first, statistics.median(times), out
 
 
 def same_body(n):

@@ -1,4 +1,8 @@
-"""The record format of every benchmark (run.py, compile_times.py, sweep_scaling.py)."""
+"""The record format of every benchmark (run.py, compile_times.py, sweep_scaling.py), and
+the one `timed` they share (here, not in run.py, whose import needs numba)."""
+
+import statistics
+import time
 
 
 def record(name, gdsmc_s, baseline, baseline_s, n=1, notes=""):
@@ -21,3 +25,18 @@ def save(path, records):
     if path:
         with open(path, "w") as f:
             json.dump(records, f, indent=1)
+
+
+def timed(fn, repeats):
+    """(compile-or-first-call seconds, median of `repeats` further calls, last result)."""
+    import jax
+
+    t = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    first = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+    return first, statistics.median(times), out

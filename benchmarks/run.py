@@ -13,7 +13,6 @@ import json
 import os
 import pathlib
 import platform
-import statistics
 import sys
 import time
 
@@ -32,7 +31,7 @@ import compile_times  # noqa: E402
 import numpy_arm  # noqa: E402
 import sweep_scaling  # noqa: E402
 from problem import LAM, PHI, T1, K, gain_cost, step_test, tune_gradient, tune_layout  # noqa: E402
-from records import record  # noqa: E402
+from records import record, timed  # noqa: E402
 
 try:
     import numba_arm  # noqa: E402
@@ -47,19 +46,6 @@ RTOL, ATOL = 1e-6, 1e-8
 # eigenvalue is ~-20000/s, so 1 ms is outside RK4's stability region (a wrong answer,
 # see the notes' |q diff|); 0.1 ms is stable and as accurate as the adaptive solve.
 NUMBA_DTS = {"numba-RK4": 1e-3, "numba-RK4-0.1ms": 1e-4}
-
-
-def timed(fn, repeats):
-    """(compile-or-first-call seconds, median of `repeats` further calls, last result)."""
-    t = time.perf_counter()
-    out = jax.block_until_ready(fn())
-    first = time.perf_counter() - t
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t)
-    return first, statistics.median(times), out
 
 
 LSODA_BUDGET = 20_000  # RHS calls: 10x a normal noise-free LSODA solve
