@@ -11,6 +11,7 @@ import pathlib
 import shutil
 import sys
 import tempfile
+import time
 from typing import Annotated, Literal
 
 import tyro
@@ -388,3 +389,159 @@ def versions() -> dict:
         "numpy": numpy.__version__,
         "python": sys.version.split()[0],
     }
+
+
+@dataclasses.dataclass
+class Experiment:
+    """A finished run of an experiment script: its resolved config, its run directory, what
+    its `run` returned, and when it started (`time.perf_counter`)."""
+
+    cfg: object
+    out_dir: pathlib.Path
+    out: object
+    t_start: float
+
+    def elapsed(self) -> float:
+        """Seconds since the start, the config's loading included."""
+        return time.perf_counter() - self.t_start
+
+
+def experiment(
+    config_cls, argv, script: str, *, resolve, run, write, versions=versions, before_jax=None
+) -> Experiment:
+    """What every experiment script's main() does around its own work, in this order:
+
+    1. the config from the command line (`argv`, default sys.argv[1:]; `load_config`),
+       then `resolve(cfg)` (--quick and the checks, before anything compiles);
+    2. the run directory (`resolve_out`: runs/<script>-<timestamp>, or --out, an existing
+       one refused unless --overwrite);
+    3. `before_jax(cfg)` if given (what must precede JAX's backend start-up), then JAX in
+       float64 and, with output.cache, the persistent compilation cache;
+    4. `out = run(cfg)`;
+    5. the files, in a `RunDir` renamed into place at the end or removed on any exception
+       (an interrupted run leaves nothing): config.json (the config and `versions()`),
+       then whatever `write(cfg, out, run_dir)` writes.
+    """
+    t_start = time.perf_counter()
+    cfg = resolve(load_config(config_cls, sys.argv[1:] if argv is None else argv))
+    out_dir = resolve_out(cfg.output, script)
+    if before_jax is not None:
+        before_jax(cfg)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    if cfg.output.cache:
+        enable_compilation_cache()
+    out = run(cfg)
+    run_dir = RunDir(out_dir)
+    try:
+        run_dir.write_json("config.json", {"config": cfg, "versions": versions()})
+        write(cfg, out, run_dir)
+        run_dir.commit()
+    except BaseException:
+        run_dir.abort()
+        raise
+    return Experiment(cfg, out_dir, out, t_start)
+
+
+def cli(main):
+    """Run `main()` as a command: a refused config value or an existing run directory
+    exits with its message, without a traceback."""
+    try:
+        main()
+    except (ValueError, FileExistsError) as err:
+        raise SystemExit(f"error: {err}") from None
+
+
+# --- Monte-Carlo sweeps over noise levels (robustness_sweep.py, soft_robot.py) ---------------
+
+
+def sweep_levels(plant, ctrls: dict, ref, t1, sweep, labels: dict, what: str, **sweep_kwargs):
+    """Each controller of `ctrls` swept (`gdsmc.sweep`) at each noise level of `sweep` (a
+    robustness_sweep.SweepConfig: n samples from `seed`, `uncertainty`, `chunk`; level 0:
+    no noise), `what` naming the samples in the progress line and `sweep_kwargs` going to
+    gdsmc.sweep. Returns `({name: {"level": SweepResult.summary()}}, arrays)`, arrays
+    holding the per-sample values as "name/level/metric" and "name/level/ok"."""
+    import jax
+    import numpy as np
+
+    import gdsmc
+
+    results, arrays = {}, {}
+    for name, ctrl in ctrls.items():
+        results[name] = {}
+        for level in sweep.levels:
+            print(f"sweep {labels[name]}, noise level {level:g}: {sweep.n} {what}")
+            res = gdsmc.sweep(
+                plant,
+                ctrl,
+                ref,
+                t1,
+                n=sweep.n,
+                key=jax.random.key(sweep.seed),
+                uncertainty=sweep.uncertainty,
+                noise_level=level if level > 0 else None,
+                chunk=sweep.chunk,
+                **sweep_kwargs,
+            )
+            results[name][f"{level:g}"] = res.summary()
+            for k, v in res.metrics.items():
+                arrays[f"{name}/{level:g}/{k}"] = np.asarray(v)
+            arrays[f"{name}/{level:g}/ok"] = np.asarray(res.ok)
+    return results, arrays
+
+
+def sweep_table(results: dict, labels: dict) -> list[str]:
+    """The markdown table of `sweep_levels`' results, a row per controller (in `labels`'
+    order) and noise level: failures, RMS error and overshoot (median [5th, 95th
+    percentile] over the ok samples) and the mean cost."""
+    lines = [
+        "| controller | noise | failed | RMS error p50 [p5, p95] | overshoot % p50 [p5, p95] "
+        "| cost mean |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, label in labels.items():
+        for level, s in results[name].items():
+            r, o = s["rms_error"], s["overshoot_pct"]
+            lines.append(
+                f"| {label} | {level} | {s['n_failed']} / {s['n_ok'] + s['n_failed']} | "
+                f"{r['p50']:.3g} [{r['p5']:.3g}, {r['p95']:.3g}] | "
+                f"{o['p50']:.3g} [{o['p5']:.3g}, {o['p95']:.3g}] | {s['cost']['mean']:.4g} |"
+            )
+    return lines
+
+
+def sweep_boxes(file, arrays, labels: dict, levels, metric, *, ylabel, title, scale, rotation=0):
+    """A PNG at `file`: one panel per noise level, a box per controller (in `labels`' order)
+    of `metric` over its ok samples (`sweep_levels`' arrays), its failures under its tick;
+    `scale`: the value axis' `set_yscale` keywords."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(
+        1,
+        len(levels),
+        figsize=(4 * len(levels), 4.5),
+        sharey=True,
+        constrained_layout=True,
+        squeeze=False,
+    )
+    for ax, level in zip(axes[0], levels, strict=True):
+        data, ticks = [], []
+        for name, label in labels.items():
+            ok = arrays[f"{name}/{level:g}/ok"]
+            v = arrays[f"{name}/{level:g}/{metric}"][ok]
+            data.append(v[np.isfinite(v)])
+            ticks.append(f"{label}\n{int((~ok).sum())} failed")
+        ax.boxplot(data, showfliers=True)
+        ax.set_yscale(**scale)
+        ax.grid(True, which="major", axis="y", alpha=0.3)
+        ax.set_xticks(range(1, len(labels) + 1), ticks, rotation=rotation)
+        ax.set_title(f"noise level {level:g}")
+    axes[0][0].set_ylabel(ylabel)
+    fig.suptitle(title)
+    fig.savefig(file, dpi=110)
+    plt.close(fig)

@@ -15,7 +15,6 @@ zoom, box plots over the sweep, tuning convergence) to a run directory.
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 
 import common
@@ -390,44 +389,29 @@ def figures(out, path):
     plt.close(fig)
 
 
+def write(cfg: Config, out: dict, run_dir):
+    """The figures, metrics.json and results.md."""
+    out["noise_level"], out["n_sweep"] = cfg.noise_level, cfg.sweep
+    figures(out, run_dir.path)
+    metrics = {
+        "results": out["results"],
+        "sweep": out["sweep"],
+        "tuning": {n: out["history"][n] for n in FAMILIES},
+        "tuned": {n: _gains(out, n) for n in FAMILIES},
+        "timings": out["timings"],
+    }
+    run_dir.write_json("metrics.json", metrics)
+    run_dir.path("results.md").write_text(results_markdown(cfg, out))
+
+
 def main(argv: list[str] | None = None) -> dict:
-    t_start = time.perf_counter()
-    cfg = resolve(common.load_config(Config, sys.argv[1:] if argv is None else argv))
-    out_dir = common.resolve_out(cfg.output, "compare")
-
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    if cfg.output.cache:
-        common.enable_compilation_cache()
-
-    run_dir = common.RunDir(out_dir)
-    try:
-        out = run(cfg)
-        out["noise_level"], out["n_sweep"] = cfg.noise_level, cfg.sweep
-        figures(out, run_dir.path)
-        metrics = {
-            "results": out["results"],
-            "sweep": out["sweep"],
-            "tuning": {n: out["history"][n] for n in FAMILIES},
-            "tuned": {n: _gains(out, n) for n in FAMILIES},
-            "timings": out["timings"],
-        }
-        run_dir.write_json("config.json", {"config": cfg, "versions": common.versions()})
-        run_dir.write_json("metrics.json", metrics)
-        run_dir.path("results.md").write_text(results_markdown(cfg, out))
-        run_dir.commit()
-    except BaseException:
-        run_dir.abort()
-        raise
-    print(results_markdown(cfg, out))
-    print(f"total {time.perf_counter() - t_start:.1f} s; wrote {out_dir}/")
-    out["out_dir"] = out_dir
+    exp = common.experiment(Config, argv, "compare", resolve=resolve, run=run, write=write)
+    out = exp.out
+    print(results_markdown(exp.cfg, out))
+    print(f"total {exp.elapsed():.1f} s; wrote {exp.out_dir}/")
+    out["out_dir"] = exp.out_dir
     return out
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, FileExistsError) as err:
-        raise SystemExit(f"error: {err}") from None
+    common.cli(main)

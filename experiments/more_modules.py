@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 import time
 
 import common
@@ -443,41 +442,25 @@ def metrics_json(out: dict) -> dict:
     }
 
 
+def write(cfg: Config, out: dict, run_dir):
+    """The four figures, metrics.json and results.md."""
+    t = time.perf_counter()
+    figures(cfg, out, run_dir.path)
+    out["timings"]["figures"] = time.perf_counter() - t
+    run_dir.write_json("metrics.json", metrics_json(out))
+    run_dir.path("results.md").write_text(results_markdown(cfg, out))
+
+
 def main(argv: list[str] | None = None) -> dict:
-    t_start = time.perf_counter()
-    cfg = resolve(common.load_config(Config, sys.argv[1:] if argv is None else argv))
-    out_dir = common.resolve_out(cfg.output, "more_modules")
-
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    if cfg.output.cache:
-        common.enable_compilation_cache()
-
-    run_dir = common.RunDir(out_dir)
-    try:
-        out = run(cfg)
-        t = time.perf_counter()
-        figures(cfg, out, run_dir.path)
-        out["timings"]["figures"] = time.perf_counter() - t
-        metrics = metrics_json(out)
-        run_dir.write_json("config.json", {"config": cfg, "versions": common.versions()})
-        run_dir.write_json("metrics.json", metrics)
-        run_dir.path("results.md").write_text(results_markdown(cfg, out))
-        run_dir.commit()
-    except BaseException:
-        run_dir.abort()
-        raise
-    out["timings"]["total"] = time.perf_counter() - t_start
-    print(results_markdown(cfg, out))
+    exp = common.experiment(Config, argv, "more_modules", resolve=resolve, run=run, write=write)
+    out = exp.out
+    out["timings"]["total"] = exp.elapsed()
+    print(results_markdown(exp.cfg, out))
     print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in out["timings"].items()))
-    print(f"wrote {out_dir}/ (config.json, metrics.json, results.md, figures)")
-    out["out_dir"] = out_dir
+    print(f"wrote {exp.out_dir}/ (config.json, metrics.json, results.md, figures)")
+    out["out_dir"] = exp.out_dir
     return out
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, FileExistsError) as err:
-        raise SystemExit(f"error: {err}") from None
+    common.cli(main)

@@ -14,7 +14,6 @@ The paper's protocol (../shared/PAPER.md §4) on gdsmc's default arm and step te
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 
 import common
@@ -296,57 +295,41 @@ def summary_table(out: dict) -> str:
     return "\n".join(rows)
 
 
-def main(argv: list[str] | None = None) -> dict:
-    t_start = time.perf_counter()
-    cfg = common.load_config(Config, sys.argv[1:] if argv is None else argv)
-    cfg = resolve(cfg)
-    out_dir = common.resolve_out(cfg.output, "reproduce")
-
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    if cfg.output.cache:
-        common.enable_compilation_cache()
+def write(cfg: Config, out: dict, run_dir):
+    """Figures 3-8 and the convergence plot, metrics.json (also out["metrics"]), results.md."""
     import figures
 
-    run_dir = common.RunDir(out_dir)
-    try:
-        out = run(cfg)
-        t = time.perf_counter()
-        figures.paper_figures(out, run_dir.path)
-        out["timings"]["figures"] = time.perf_counter() - t
-        tune = out["tune"]
-        metrics = {
-            "controllers": {"smc": gains(out["smc"]), "gdsmc": gains(out["gd"])},
-            "results": out["results"],
-            "paper": PAPER,
-            "tuning": {
-                "history": tune.history,
-                "message": tune.message,
-                "initial_cost": tune.initial_cost,
-                "best_cost": tune.best_cost,
-            },
-        }
-        run_dir.write_json("config.json", {"config": cfg, "versions": common.versions()})
-        run_dir.write_json("metrics.json", metrics)
-        run_dir.path("results.md").write_text(results_markdown(out))
-        run_dir.commit()
-    except BaseException:
-        run_dir.abort()
-        raise
-    out["timings"]["total"] = time.perf_counter() - t_start
+    t = time.perf_counter()
+    figures.paper_figures(out, run_dir.path)
+    out["timings"]["figures"] = time.perf_counter() - t
+    tune = out["tune"]
+    out["metrics"] = {
+        "controllers": {"smc": gains(out["smc"]), "gdsmc": gains(out["gd"])},
+        "results": out["results"],
+        "paper": PAPER,
+        "tuning": {
+            "history": tune.history,
+            "message": tune.message,
+            "initial_cost": tune.initial_cost,
+            "best_cost": tune.best_cost,
+        },
+    }
+    run_dir.write_json("metrics.json", out["metrics"])
+    run_dir.path("results.md").write_text(results_markdown(out))
+
+
+def main(argv: list[str] | None = None) -> dict:
+    exp = common.experiment(Config, argv, "reproduce", resolve=resolve, run=run, write=write)
+    out, tune = exp.out, exp.out["tune"]
+    out["timings"]["total"] = exp.elapsed()
     print()
     print(summary_table(out))
     print(f"\ntuning: {tune.message}; cost {tune.initial_cost:.4g} -> {tune.best_cost:.4g}")
     print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in out["timings"].items()))
-    print(f"wrote {out_dir}/ (config.json, metrics.json, results.md, figures)")
-    out["out_dir"] = out_dir
-    out["metrics"] = metrics
+    print(f"wrote {exp.out_dir}/ (config.json, metrics.json, results.md, figures)")
+    out["out_dir"] = exp.out_dir
     return out
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, FileExistsError) as err:
-        raise SystemExit(f"error: {err}") from None
+    common.cli(main)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import sys
 import time
 
 import common
@@ -111,19 +110,16 @@ def resolve(cfg: Config) -> Config:
     return cfg
 
 
-def main(argv: list[str] | None = None) -> dict:
-    t_start = time.perf_counter()
-    cfg = resolve(common.load_config(Config, sys.argv[1:] if argv is None else argv))
-    out_dir = common.resolve_out(cfg.output, "sweep")
+def host_devices(cfg: Config):
+    """One XLA host device per core (`devices`): must precede JAX's backend start-up."""
     if cfg.devices:
-        # must precede JAX's backend start-up: one XLA host device per core
         flags = os.environ.get("XLA_FLAGS", "")
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={cfg.devices}"
-    import jax
 
-    jax.config.update("jax_enable_x64", True)
-    if cfg.output.cache:
-        common.enable_compilation_cache()
+
+def run(cfg: Config) -> dict:
+    """The three controllers, each swept at every noise level: summary, arrays, timings."""
+    import jax
     import jax.numpy as jnp
     import numpy as np
 
@@ -138,11 +134,33 @@ def main(argv: list[str] | None = None) -> dict:
     solver = cfg.solver.build()
     sim = {"solver": solver, "rtol": cfg.solver.rtol, "atol": cfg.solver.atol}
     par = {"workers": cfg.workers or None}
-    opt = cfg.tuning.build()
     timings = {}
 
     t = time.perf_counter()
     print(f"devices: {jax.devices()}")
+    ctrls = {"smc": smc, **tuned(cfg, arm, smc, ref, par, sim)}
+    timings["tuning"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    results, arrays = common.sweep_levels(
+        arm, ctrls, ref, t1, cfg.sweep, LABELS, "samples", progress=True, **par, **sim
+    )
+    gains = {k: {"lam": np.asarray(v.lam), "K": np.asarray(v.K)} for k, v in ctrls.items()}
+    timings["sweeps"] = time.perf_counter() - t
+    return {
+        "summary": {"controllers": gains, "results": results},
+        "arrays": arrays,
+        "timings": timings,
+    }
+
+
+def tuned(cfg: Config, arm, smc, ref, par, sim) -> dict:
+    """GD-SMC (tuned on the certain arm) and robust GD-SMC (on perturbed arms with noise)."""
+    import jax
+
+    import gdsmc
+
+    t1, opt = cfg.reference.t1, cfg.tuning.build()
     print("tuning GD-SMC on the certain arm ...")
     gd = gdsmc.tune(arm, smc, ref, t1, optimizer=opt, steps=cfg.tuning.steps, **par, **sim).best
     print("robust tuning on perturbed arms with noise ...")
@@ -165,55 +183,30 @@ def main(argv: list[str] | None = None) -> dict:
         **par,
         **sim,
     ).best
-    timings["tuning"] = time.perf_counter() - t
+    return {"gdsmc": gd, "robust": robust}
 
-    t = time.perf_counter()
-    ctrls = {"smc": smc, "gdsmc": gd, "robust": robust}
-    arrays, summary = {}, {"controllers": {}, "results": {}}
-    sw = cfg.sweep
-    for name, ctrl in ctrls.items():
-        summary["controllers"][name] = {"lam": np.asarray(ctrl.lam), "K": np.asarray(ctrl.K)}
-        summary["results"][name] = {}
-        for level in sw.levels:
-            print(f"sweep {LABELS[name]}, noise level {level:g}: {sw.n} samples")
-            res = gdsmc.sweep(
-                arm,
-                ctrl,
-                ref,
-                t1,
-                n=sw.n,
-                key=jax.random.key(sw.seed),
-                uncertainty=sw.uncertainty,
-                noise_level=level if level > 0 else None,
-                chunk=sw.chunk,
-                progress=True,
-                **par,
-                **sim,
-            )
-            for k, v in res.metrics.items():
-                arrays[f"{name}/{level:g}/{k}"] = v
-            arrays[f"{name}/{level:g}/ok"] = res.ok
-            summary["results"][name][f"{level:g}"] = res.summary()
-    timings["sweeps"] = time.perf_counter() - t
 
-    run_dir = common.RunDir(out_dir)
-    try:
-        with open(run_dir.path("metrics.npz"), "wb") as f:
-            np.savez(f, **arrays)
-        run_dir.write_json("summary.json", summary)
-        run_dir.write_json("config.json", {"config": cfg, "versions": common.versions()})
-        run_dir.path("results.md").write_text(table(cfg, summary))
-        box_plots(cfg, arrays, run_dir.path)
-        run_dir.commit()
-    except BaseException:
-        run_dir.abort()
-        raise
-    timings["total"] = time.perf_counter() - t_start
+def write(cfg: Config, out: dict, run_dir):
+    import numpy as np
+
+    with open(run_dir.path("metrics.npz"), "wb") as f:
+        np.savez(f, **out["arrays"])
+    run_dir.write_json("summary.json", out["summary"])
+    run_dir.path("results.md").write_text(table(cfg, out["summary"]))
+    box_plots(cfg, out["arrays"], run_dir.path)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    exp = common.experiment(
+        Config, argv, "sweep", resolve=resolve, run=run, write=write, before_jax=host_devices
+    )
+    out, summary = exp.out, exp.out["summary"]
+    out["timings"]["total"] = exp.elapsed()
     print()
-    print(table(cfg, summary))
-    print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
-    print(f"wrote {out_dir}/")
-    return {"out_dir": out_dir, "summary": summary, "arrays": arrays}
+    print(table(exp.cfg, summary))
+    print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in out["timings"].items()))
+    print(f"wrote {exp.out_dir}/")
+    return {"out_dir": exp.out_dir, "summary": summary, "arrays": out["arrays"]}
 
 
 def table(cfg, summary) -> str:
@@ -221,31 +214,16 @@ def table(cfg, summary) -> str:
         f"# Robustness sweep: {cfg.sweep.n} samples per cell, arm perturbed by "
         f"±{100 * cfg.sweep.uncertainty:g}%",
         "",
-        "| controller | noise | failed | RMS error p50 [p5, p95] | overshoot % p50 [p5, p95] "
-        "| cost mean |",
-        "|---|---|---|---|---|---|",
+        *common.sweep_table(summary["results"], LABELS),
+        "",
     ]
-    for name in CONTROLLERS:
-        for level, s in summary["results"][name].items():
-            r, o = s["rms_error"], s["overshoot_pct"]
-            lines.append(
-                f"| {LABELS[name]} | {level} | {s['n_failed']} / {s['n_ok'] + s['n_failed']} | "
-                f"{r['p50']:.3g} [{r['p5']:.3g}, {r['p95']:.3g}] | "
-                f"{o['p50']:.3g} [{o['p5']:.3g}, {o['p95']:.3g}] | {s['cost']['mean']:.4g} |"
-            )
-    lines.append("")
     return "\n".join(lines)
 
 
 def box_plots(cfg, arrays, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
     # Log scales: a controller's outliers can sit orders of magnitude above the others'
     # boxes (overshoot includes 0, hence symlog, linear below 1%).
+    sw = cfg.sweep
     for metric, label, fname, scale in (
         ("rms_error", "RMS tracking error [m, rad]", "box_rms_error.png", {"value": "log"}),
         (
@@ -255,34 +233,12 @@ def box_plots(cfg, arrays, path):
             {"value": "symlog", "linthresh": 1.0},
         ),
     ):
-        fig, axes = plt.subplots(
-            1,
-            len(cfg.sweep.levels),
-            figsize=(4 * len(cfg.sweep.levels), 4.5),
-            sharey=True,
-            constrained_layout=True,
-            squeeze=False,
-        )
-        for ax, level in zip(axes[0], cfg.sweep.levels, strict=True):
-            data, ticks = [], []
-            for name in CONTROLLERS:
-                ok = arrays[f"{name}/{level:g}/ok"]
-                v = arrays[f"{name}/{level:g}/{metric}"][ok]
-                data.append(v[np.isfinite(v)])
-                ticks.append(f"{LABELS[name]}\n{int((~ok).sum())} failed")
-            ax.boxplot(data, showfliers=True)
-            ax.set_yscale(**scale)
-            ax.grid(True, which="major", axis="y", alpha=0.3)
-            ax.set_xticks(range(1, len(CONTROLLERS) + 1), ticks, rotation=15)
-            ax.set_title(f"noise level {level:g}")
-        axes[0][0].set_ylabel(label)
-        fig.suptitle(f"{label}: {cfg.sweep.n} perturbed arms (±{100 * cfg.sweep.uncertainty:g}%)")
-        fig.savefig(path(fname), dpi=110)
-        plt.close(fig)
+        title = f"{label}: {sw.n} perturbed arms (±{100 * sw.uncertainty:g}%)"
+        common.sweep_boxes(
+            path(fname), arrays, LABELS, sw.levels, metric, ylabel=label, title=title,
+            scale=scale, rotation=15,
+        )  # fmt: skip
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, FileExistsError) as err:
-        raise SystemExit(f"error: {err}") from None
+    common.cli(main)

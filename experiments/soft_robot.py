@@ -22,7 +22,6 @@ backbone.png, strains.png, tip.png, box_rms_error.png into a run directory.
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 
 import common
@@ -249,15 +248,8 @@ def trial_and_error_smc(plant, c: ControllerConfig):
     )
 
 
-def main(argv: list[str] | None = None) -> dict:
-    t_start = time.perf_counter()
-    cfg = resolve(common.load_config(Config, sys.argv[1:] if argv is None else argv))
-    out_dir = common.resolve_out(cfg.output, "soft_robot")
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    if cfg.output.cache:
-        common.enable_compilation_cache()
+def run(cfg: Config) -> dict:
+    """Tuning, the step runs of both controllers and their sweeps."""
     import jax.numpy as jnp
 
     import gdsmc
@@ -286,6 +278,29 @@ def main(argv: list[str] | None = None) -> dict:
     timings["tuning"] = time.perf_counter() - t
 
     t = time.perf_counter()
+    runs, metrics = step_runs(plant, ctrls, ref, t1, sim)
+    timings["runs"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    sweeps, arrays = common.sweep_levels(
+        plant, ctrls, ref, t1, cfg.sweep, LABELS, "perturbed robots",
+        noise_sample_time=cfg.noise_sample_time, progress=False, **sim,
+    )  # fmt: skip
+    timings["sweeps"] = time.perf_counter() - t
+
+    gains = {k: {"lam": np.asarray(v.lam), "K": np.asarray(v.K)} for k, v in ctrls.items()}
+    return {
+        "plant": plant, "ref": ref, "tuned": tuned, "runs": runs, "metrics": metrics,
+        "gains": gains, "sweeps": sweeps, "arrays": arrays, "timings": timings,
+    }  # fmt: skip
+
+
+def step_runs(plant, ctrls, ref, t1, sim):
+    """Each controller's step run on the nominal robot, and its metrics (tip error too)."""
+    import jax.numpy as jnp
+
+    import gdsmc
+
     ts = jnp.linspace(0.0, t1, 501)
     runs, metrics = {}, {}
     for name, ctrl in ctrls.items():
@@ -296,55 +311,33 @@ def main(argv: list[str] | None = None) -> dict:
         tip, goal = plant.tip_poses(traj)[-1], plant.tip_poses(ref.qf[None])[0]
         m["final_tip_error_mm"] = 1e3 * float(jnp.linalg.norm(tip[1:] - goal[1:]))
         metrics[name] = m
-    timings["runs"] = time.perf_counter() - t
+    return runs, metrics
 
-    t = time.perf_counter()
-    sweeps, arrays = {}, {}
-    sw = cfg.sweep
-    for name, ctrl in ctrls.items():
-        sweeps[name] = {}
-        for level in sw.levels:
-            print(f"sweep {LABELS[name]}, noise level {level:g}: {sw.n} perturbed robots")
-            res = gdsmc.sweep(
-                plant,
-                ctrl,
-                ref,
-                t1,
-                n=sw.n,
-                key=jax.random.key(sw.seed),
-                uncertainty=sw.uncertainty,
-                noise_level=level if level > 0 else None,
-                noise_sample_time=cfg.noise_sample_time,
-                chunk=sw.chunk,
-                progress=False,
-                **sim,
-            )
-            sweeps[name][f"{level:g}"] = res.summary()
-            for k, v in res.metrics.items():
-                arrays[f"{name}/{level:g}/{k}"] = np.asarray(v)
-            arrays[f"{name}/{level:g}/ok"] = np.asarray(res.ok)
-    timings["sweeps"] = time.perf_counter() - t
 
-    gains = {k: {"lam": np.asarray(v.lam), "K": np.asarray(v.K)} for k, v in ctrls.items()}
-    run_dir = common.RunDir(out_dir)
-    try:
-        run_dir.write_json("config.json", {"config": cfg, "versions": versions()})
-        run_dir.write_json("metrics.json", {"runs": metrics, "gains": gains})
-        run_dir.write_json("summary.json", sweeps)
-        with open(run_dir.path("sweep.npz"), "wb") as f:
-            np.savez(f, **arrays)
-        run_dir.path("results.md").write_text(table(cfg, metrics, gains, sweeps, tuned))
-        figures(cfg, plant, ref, runs, arrays, run_dir.path)
-        run_dir.commit()
-    except BaseException:
-        run_dir.abort()
-        raise
-    timings["total"] = time.perf_counter() - t_start
+def write(cfg: Config, out: dict, run_dir):
+    run_dir.write_json("metrics.json", {"runs": out["metrics"], "gains": out["gains"]})
+    run_dir.write_json("summary.json", out["sweeps"])
+    with open(run_dir.path("sweep.npz"), "wb") as f:
+        np.savez(f, **out["arrays"])
+    run_dir.path("results.md").write_text(results_markdown(cfg, out))
+    figures(cfg, out["plant"], out["ref"], out["runs"], out["arrays"], run_dir.path)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    exp = common.experiment(
+        Config, argv, "soft_robot", resolve=resolve, run=run, write=write, versions=versions
+    )
+    out = exp.out
+    out["timings"]["total"] = exp.elapsed()
     print()
-    print(table(cfg, metrics, gains, sweeps, tuned))
-    print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
-    print(f"wrote {out_dir}/")
-    return {"out_dir": out_dir, "metrics": metrics, "summary": sweeps}
+    print(results_markdown(exp.cfg, out))
+    print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in out["timings"].items()))
+    print(f"wrote {exp.out_dir}/")
+    return {"out_dir": exp.out_dir, "metrics": out["metrics"], "summary": out["sweeps"]}
+
+
+def results_markdown(cfg: Config, out: dict) -> str:
+    return table(cfg, out["metrics"], out["gains"], out["sweeps"], out["tuned"])
 
 
 def versions() -> dict:
@@ -383,19 +376,9 @@ def table(cfg, metrics, gains, sweeps, tuned) -> str:
         f"scaled by U[{1 - sw.uncertainty:g}, {1 + sw.uncertainty:g}], nominal model in the "
         "controller; input noise relative to the undisturbed generalized forces.",
         "",
-        "| controller | noise | failed | RMS error p50 [p5, p95] | overshoot % p50 [p5, p95] "
-        "| cost mean |",
-        "|---|---|---|---|---|---|",
+        *common.sweep_table(sweeps, LABELS),
+        "",
     ]
-    for name in CONTROLLERS:
-        for level, s in sweeps[name].items():
-            e, o = s["rms_error"], s["overshoot_pct"]
-            lines.append(
-                f"| {LABELS[name]} | {level} | {s['n_failed']} / {s['n_ok'] + s['n_failed']} | "
-                f"{e['p50']:.3g} [{e['p5']:.3g}, {e['p95']:.3g}] | "
-                f"{o['p50']:.3g} [{o['p5']:.3g}, {o['p95']:.3g}] | {s['cost']['mean']:.4g} |"
-            )
-    lines.append("")
     return "\n".join(lines)
 
 
@@ -496,37 +479,13 @@ def figures(cfg, plant, ref, runs, arrays, path):
     plt.close(fig)
 
     # box plots over the sweep
-    levels = cfg.sweep.levels
-    fig, axes = plt.subplots(
-        1,
-        len(levels),
-        figsize=(4 * len(levels), 4.5),
-        sharey=True,
-        constrained_layout=True,
-        squeeze=False,
-    )
-    for ax, level in zip(axes[0], levels, strict=True):
-        data, ticks = [], []
-        for name in CONTROLLERS:
-            ok = arrays[f"{name}/{level:g}/ok"]
-            v = arrays[f"{name}/{level:g}/rms_error"][ok]
-            data.append(v[np.isfinite(v)])
-            ticks.append(f"{LABELS[name]}\n{int((~ok).sum())} failed")
-        ax.boxplot(data, showfliers=True)
-        ax.set_yscale("log")
-        ax.set_xticks(range(1, len(CONTROLLERS) + 1), ticks)
-        ax.set_title(f"noise level {level:g}")
-        ax.grid(alpha=0.3, axis="y")
-    axes[0][0].set_ylabel("RMS strain tracking error")
-    fig.suptitle(
-        f"{cfg.sweep.n} robots, density, stiffness and damping ±{100 * cfg.sweep.uncertainty:g}%"
-    )
-    fig.savefig(path("box_rms_error.png"), dpi=110)
-    plt.close(fig)
+    sw = cfg.sweep
+    title = f"{sw.n} robots, density, stiffness and damping ±{100 * sw.uncertainty:g}%"
+    common.sweep_boxes(
+        path("box_rms_error.png"), arrays, LABELS, sw.levels, "rms_error",
+        ylabel="RMS strain tracking error", title=title, scale={"value": "log"},
+    )  # fmt: skip
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, FileExistsError) as err:
-        raise SystemExit(f"error: {err}") from None
+    common.cli(main)
