@@ -405,6 +405,13 @@ class Experiment:
         """Seconds since the start, the config's loading included."""
         return time.perf_counter() - self.t_start
 
+    def report(self, timings: dict, files: str = "") -> None:
+        """The run's last console lines: `timings` with the total since the start added
+        (to the dict too), and where the run went (then `files`)."""
+        timings["total"] = self.elapsed()
+        print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
+        print(f"wrote {self.out_dir}/{files}")
+
 
 def experiment(
     config_cls, argv, script: str, *, resolve, run, write, versions=versions, before_jax=None

@@ -454,10 +454,8 @@ def write(cfg: Config, out: dict, run_dir):
 def main(argv: list[str] | None = None) -> dict:
     exp = common.experiment(Config, argv, "more_modules", resolve=resolve, run=run, write=write)
     out = exp.out
-    out["timings"]["total"] = exp.elapsed()
     print(results_markdown(exp.cfg, out))
-    print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in out["timings"].items()))
-    print(f"wrote {exp.out_dir}/ (config.json, metrics.json, results.md, figures)")
+    exp.report(out["timings"], " (config.json, metrics.json, results.md, figures)")
     out["out_dir"] = exp.out_dir
     return out
 

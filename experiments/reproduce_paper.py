@@ -321,12 +321,10 @@ def write(cfg: Config, out: dict, run_dir):
 def main(argv: list[str] | None = None) -> dict:
     exp = common.experiment(Config, argv, "reproduce", resolve=resolve, run=run, write=write)
     out, tune = exp.out, exp.out["tune"]
-    out["timings"]["total"] = exp.elapsed()
     print()
     print(summary_table(out))
     print(f"\ntuning: {tune.message}; cost {tune.initial_cost:.4g} -> {tune.best_cost:.4g}")
-    print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in out["timings"].items()))
-    print(f"wrote {exp.out_dir}/ (config.json, metrics.json, results.md, figures)")
+    exp.report(out["timings"], " (config.json, metrics.json, results.md, figures)")
     out["out_dir"] = exp.out_dir
     return out
 

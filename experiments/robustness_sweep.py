@@ -201,11 +201,9 @@ def main(argv: list[str] | None = None) -> dict:
         Config, argv, "sweep", resolve=resolve, run=run, write=write, before_jax=host_devices
     )
     out, summary = exp.out, exp.out["summary"]
-    out["timings"]["total"] = exp.elapsed()
     print()
     print(table(exp.cfg, summary))
-    print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in out["timings"].items()))
-    print(f"wrote {exp.out_dir}/")
+    exp.report(out["timings"])
     return {"out_dir": exp.out_dir, "summary": summary, "arrays": out["arrays"]}
 
 

@@ -328,11 +328,9 @@ def main(argv: list[str] | None = None) -> dict:
         Config, argv, "soft_robot", resolve=resolve, run=run, write=write, versions=versions
     )
     out = exp.out
-    out["timings"]["total"] = exp.elapsed()
     print()
     print(results_markdown(exp.cfg, out))
-    print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in out["timings"].items()))
-    print(f"wrote {exp.out_dir}/")
+    exp.report(out["timings"])
     return {"out_dir": exp.out_dir, "metrics": out["metrics"], "summary": out["sweeps"]}
 
 
