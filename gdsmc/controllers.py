@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PyTree
 
-from .dynamics import solve_input
+from .dynamics import mass_matrix_and_bias, solve_input
 from .linalg import matvec
 from .params import as_float_array, check_values
 from .reaching import SWITCHINGS, AbstractReaching, ConstantRate, check_choice
@@ -177,7 +177,8 @@ class SlidingModeController(AbstractController):
         e, ed = q - q_d, qd - qd_d
         a = self.surface.acceleration(e, ed, _z(z, e), qdd_d)
         r = self.reaching.force(self.sliding_surface(q, qd, q_d, qd_d, z), state)
-        return matvec(model.mass_matrix(q), a) + model.bias(q, qd) + r
+        D, bias = mass_matrix_and_bias(model, q, qd)
+        return matvec(D, a) + bias + r
 
     def init_state(self, n):
         check_coordinates(self.surface, n)
@@ -214,7 +215,8 @@ class ComputedTorqueController(AbstractController):
     def generalized_force(self, model, q, qd, q_d, qd_d, qdd_d, z=None, state=()):
         e, ed = q - q_d, qd - qd_d
         a = qdd_d - jnp.broadcast_to(self.kd, e.shape) * ed - jnp.broadcast_to(self.kp, e.shape) * e
-        return matvec(model.mass_matrix(q), a) + model.bias(q, qd)
+        D, bias = mass_matrix_and_bias(model, q, qd)
+        return matvec(D, a) + bias
 
 
 class LinearPID(AbstractController):

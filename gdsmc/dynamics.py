@@ -49,6 +49,10 @@ class Plant(Protocol):
 
     Optionally, a plant may define `admissible(q, q̇) -> bool`, the states where its model
     is physical; `simulate` stops and fails a run that leaves it (`ContinuumArm` does).
+    And it may define `mass_matrix_and_bias(q, q̇) -> (D, bias)`, both from one pass
+    through a model that computes them together (as SoRoMoX's `dynamics_terms` does):
+    the controllers and `forward_dynamics` then call it instead of the two methods, so
+    the closed loop traces and compiles the model once per evaluation, not twice.
     """
 
     def mass_matrix(self, q: Float[Array, " n"]) -> Float[Array, "n n"]: ...
@@ -58,9 +62,18 @@ class Plant(Protocol):
     def input_matrix(self, q: Float[Array, " n"]) -> Float[Array, "n m"]: ...
 
 
+def mass_matrix_and_bias(plant: Plant, q, qd) -> tuple[Array, Array]:
+    """(D(q), bias(q, q̇)) of any `Plant`: its own `mass_matrix_and_bias` where it
+    defines one, else `mass_matrix` and `bias`."""
+    if hasattr(plant, "mass_matrix_and_bias"):
+        return plant.mass_matrix_and_bias(q, qd)
+    return plant.mass_matrix(q), plant.bias(q, qd)
+
+
 def forward_dynamics(plant: Plant, q, qd, Q) -> Float[Array, " n"]:
     """q̈ solving D(q) q̈ + bias(q, q̇) = Q, for generalized forces Q, on any `Plant`."""
-    return spd_solve(plant.mass_matrix(q), Q - plant.bias(q, qd))
+    D, bias = mass_matrix_and_bias(plant, q, qd)
+    return spd_solve(D, Q - bias)
 
 
 def _prefix(x: Float[Array, "... N"]) -> Float[Array, "... N"]:

@@ -247,6 +247,12 @@ def _jump_ts(loop: ClosedLoop, t1: float) -> list[float]:
     return sorted(jumps)
 
 
+def _outputs(loop: ClosedLoop, ts, ys):
+    """(F, u, S, e) on the saved grid: the law at every saved state."""
+    F, u, S, e, _ = jax.vmap(loop.law)(ts, ys)
+    return F, u, S, e
+
+
 @eqx.filter_jit
 def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint):
     if isinstance(solver, FixedStep):
@@ -287,7 +293,7 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
         throw=False,
     )
     q, qd, z, x = _unpack(sol.ys)
-    F, u, S, e, _ = jax.vmap(loop.law)(sol.ts, sol.ys)
+    F, u, S, e = _outputs(loop, sol.ts, sol.ys)
     finite = jnp.all(
         jnp.stack([jnp.all(jnp.isfinite(a)) for a in (q, qd, z, F, *jax.tree.leaves(x))])
     )

@@ -131,9 +131,17 @@ class SoRoMoX(eqx.Module):
     def bias(self, q: Float[Array, " n"], qd: Float[Array, " n"]) -> Float[Array, " n"]:
         """C(q, q̇) q̇ + G(q) + K(q) + D(q) q̇: every term of SoRoMoX's forward dynamics but
         M q̈ and the actuation (`dynamics_terms`, `elastic_force`, `damping_matrix`)."""
+        return self.mass_matrix_and_bias(q, qd)[1]
+
+    @_numpy_rules
+    def mass_matrix_and_bias(self, q: Float[Array, " n"], qd: Float[Array, " n"]):
+        """(M(q), bias(q, q̇)) from one `dynamics_terms` call, as SoRoMoX's own forward
+        dynamics takes them: what gdsmc's controllers and `forward_dynamics` call (one
+        pass through the robot's kinematics for both; M equals `inertia_matrix` to
+        rounding)."""
         r = self.robot
-        _, Cqd, G = r.dynamics_terms(q, qd)
-        return Cqd + G + r.elastic_force(q) + r.damping_matrix(q) @ qd
+        M, Cqd, G = r.dynamics_terms(q, qd)
+        return M, Cqd + G + r.elastic_force(q) + r.damping_matrix(q) @ qd
 
     @_numpy_rules
     def input_matrix(self, q: Float[Array, " n"]) -> Float[Array, "n n"]:
