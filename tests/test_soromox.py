@@ -83,16 +83,17 @@ def test_acceleration_is_soromox_state_derivative(two):
     q, qd, u = random_states(jax.random.key(0), n, 8)
 
     @jax.jit
+    @jax.vmap
     def both(q, qd, u):
         ours = gdsmc.forward_dynamics(two, q, qd, two.input_matrix(q) @ u)
         theirs = r.forward_dynamics(0.0, jnp.concatenate([q, qd]), (u,))
         return ours, theirs
 
+    ours, theirs = both(q, qd, u)
     for i in range(q.shape[0]):
-        ours, theirs = both(q[i], qd[i], u[i])
-        np.testing.assert_allclose(theirs[:n], qd[i], rtol=1e-14)
-        scale = np.max(np.abs(theirs[n:]))
-        np.testing.assert_allclose(ours, theirs[n:], rtol=0, atol=1e-8 * scale)
+        np.testing.assert_allclose(theirs[i, :n], qd[i], rtol=1e-14)
+        scale = np.max(np.abs(theirs[i, n:]))
+        np.testing.assert_allclose(ours[i], theirs[i, n:], rtol=0, atol=1e-8 * scale)
 
 
 def test_rejects_robots_it_cannot_control(one):
@@ -182,11 +183,15 @@ def test_perturbed_scales_each_link(two, one):
 # these tests compile a primal, a reverse-mode and a forward-mode solve and a sweep. The
 # loop's fastest mode (the boundary layer, 7.8 RATE) is inside RK4's stability at this
 # step. Bending only: with stretch and shear (~100x stiffer than bending for their
-# inertia) ±20% softer links beat these gains (experiments/soft_robot.py).
+# inertia) ±20% softer links beat these gains (experiments/soft_robot.py). A 0.75 s
+# horizon: by its end the error has decayed below what the tip test resolves (at 0.5 s
+# the tip angle was still 2.7e-5 rad off).
 
-T1, DT = 1.0, 5e-4
+T1, DT = 0.75, 5e-4
 TARGET = jnp.array([5.0, -3.0])  # κ per segment, 1/m (0.5 and -0.3 rad over 10 cm)
 LAM, RATE = 20.0, 200.0
+THETA = jnp.array([LAM, 1.0])
+H = 1e-4  # the finite-difference step, relative to each gain
 
 
 def controller(plant, theta):
@@ -202,8 +207,7 @@ def controller(plant, theta):
 @pytest.fixture(scope="module")
 def loop(pcc):
     """A step from the straight rod to the bend TARGET; `run(θ, adjoint)` the run and its
-    tracking cost for θ = (λ, a factor on K), and `primal` it jitted (one compile for the
-    tracking test and the finite differences)."""
+    tracking cost for θ = (λ, a factor on K)."""
     ref = gdsmc.Step(jnp.zeros(2), pcc.bent(TARGET))
     cost = gdsmc.TrackingCost()
 
@@ -213,13 +217,24 @@ def loop(pcc):
         )
         return traj, cost(traj, ref)
 
-    return pcc, run, jax.jit(run)
+    return pcc, run
 
 
-def test_closed_loop_reaches_bending_target(loop):
-    plant, _, primal = loop
-    traj, _ = primal(jnp.array([LAM, 1.0]))
-    assert bool(traj.ok)
+@pytest.fixture(scope="module")
+def points(loop):
+    """The runs at THETA and at THETA ± H THETA_i e_i (i = λ, K factor), in that order:
+    one vmapped program for the tracking test and the central differences."""
+    _, run = loop
+    steps = H * jnp.diag(THETA)
+    thetas = jnp.concatenate([THETA[None], THETA + steps, THETA - steps])
+    return thetas, jax.jit(jax.vmap(run))(thetas)
+
+
+def test_closed_loop_reaches_bending_target(loop, points):
+    plant, _ = loop
+    trajs, _ = points[1]
+    traj = jax.tree.map(lambda a: a[0], trajs)
+    assert bool(trajs.ok.all())
     np.testing.assert_allclose(traj.q[-1], TARGET, atol=1e-4 * 5)
     first = arc_tip(5.0, L)
     rel = arc_tip(-3.0, L, theta0=first[0])
@@ -228,20 +243,16 @@ def test_closed_loop_reaches_bending_target(loop):
     np.testing.assert_allclose(np.max(np.abs(traj.e), axis=0), np.abs(TARGET))  # from straight
 
 
-def test_gradients_match_finite_differences(loop):
+def test_gradients_match_finite_differences(loop, points):
     """jax.grad and forward mode of the tracking cost in θ = (λ, a factor on K) against
     central finite differences of the same solve."""
-    _, run, primal = loop
-    theta = jnp.array([LAM, 1.0])
-    reverse = jax.jit(jax.grad(lambda th: run(th)[1]))(theta)
-    forward = jax.jit(jax.jacfwd(lambda th: run(th, diffrax.ForwardMode())[1]))(theta)
-    fd = []
-    for i in range(2):
-        h = 1e-4 * theta[i]
-        dh = jnp.zeros(2).at[i].set(h)
-        fd.append((primal(theta + dh)[1] - primal(theta - dh)[1]) / (2 * h))
-    fd = np.asarray(fd)
-    assert np.all(np.abs(fd) > 1e-3 * float(primal(theta)[1])), fd  # the gains matter
+    _, run = loop
+    thetas, (_, costs) = points
+    reverse = jax.jit(jax.grad(lambda th: run(th)[1]))(THETA)
+    forward = jax.jit(jax.jacfwd(lambda th: run(th, diffrax.ForwardMode())[1]))(THETA)
+    h = thetas[1:3].diagonal() - THETA
+    fd = np.asarray((costs[1:3] - costs[3:5]) / (2 * h))
+    assert np.all(np.abs(fd) > 1e-3 * float(costs[0])), fd  # the gains matter
     np.testing.assert_allclose(reverse, fd, rtol=1e-5)
     np.testing.assert_allclose(forward, fd, rtol=1e-5)
 
@@ -250,8 +261,8 @@ def test_sweep_over_perturbed_materials(loop):
     """gdsmc.sweep on SoRoMoX robots with each link's density, stiffness and damping
     perturbed by ±20% (`perturbed`, through gdsmc.Conditions; the controller keeps the
     nominal model): every sample solves, and the samples differ."""
-    plant, _, _ = loop
-    ctrl = controller(plant, jnp.array([LAM, 1.0]))
+    plant, _ = loop
+    ctrl = controller(plant, THETA)
     ref = gdsmc.Step(jnp.zeros(2), plant.bent(TARGET))
     res = gdsmc.sweep(
         plant,
