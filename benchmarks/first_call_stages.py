@@ -102,6 +102,7 @@ def main(argv=None):
     import jax.numpy as jnp
 
     import gdsmc
+
     gs = sys.modules["gdsmc.simulate"]
 
     plant, ctrl, ref, t1 = problem(args.which)
@@ -126,7 +127,7 @@ def main(argv=None):
     traj, rw, rc = _timed(lambda: jax.block_until_ready(run()))
     out["run"] = [rw, rc]
     loop, ts = recorded["args"][0], traj.ts
-    ys = (traj.q, traj.qd, traj.z) + ((traj.controller_state,) if jax.tree.leaves(traj.controller_state) else ())
+    ys = gs._pack(traj.q, traj.qd, traj.z, traj.controller_state)
     alone = eqx.filter_jit(lambda loop, ts, ys: outputs(loop, ts, ys))
     out["outputs"], _ = _stages(alone, (loop, ts, ys))
     out["num_steps"] = int(traj.stats["num_steps"])
