@@ -17,3 +17,27 @@ def _release_compiled_programs():
     grew past what the process may hold and XLA aborted mid-compile in the last module."""
     yield
     jax.clear_caches()
+
+
+# Modules in the order of their measured run time, slowest first (compilation-bound: each
+# compiles its own closed loops). With `-n 2 --dist loadfile` (the README's test command)
+# each worker takes whole modules in this order, so the two finish close together rather
+# than one starting the longest module last. Modules not listed follow in their own order.
+SLOWEST_FIRST = (
+    "test_tune",
+    "test_smc_family",
+    "test_soromox",
+    "test_simulate",
+    "test_gradients",
+    "test_sweep",
+    "test_rosenbrock",
+    "test_n_modules",
+    "test_robustness_sweep",
+    "test_conditions",
+    "test_reproduce_paper",
+)
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))  # stable within a module

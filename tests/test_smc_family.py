@@ -514,15 +514,20 @@ def _scaled_cost(s, ctrl, adjoint):
 
 
 @eqx.filter_jit
-def _reverse_at(points, ctrl):
-    """Value and reverse-mode gradient at each point (one program: the FD points too)."""
-    f = jax.value_and_grad(_scaled_cost)
-    return jax.vmap(lambda s: f(s, ctrl, diffrax.RecursiveCheckpointAdjoint()))(points)
+def _forward_at(points, tangents, ctrl):
+    """(cost, jvp) at each (point, tangent) pair, in one forward-mode program: the basis
+    tangents at s = 0 give the gradient, the ±h points the central differences."""
+
+    def jvp(s, v):
+        return jax.jvp(lambda x: _scaled_cost(x, ctrl, diffrax.ForwardMode()), (s,), (v,))
+
+    return jax.vmap(jvp)(points, tangents)
 
 
 @eqx.filter_jit
-def _forward(s, ctrl):
-    return jax.jacfwd(_scaled_cost)(s, ctrl, diffrax.ForwardMode())
+def _reverse(ctrl):
+    zero = jnp.zeros(len(_parameters(ctrl)))
+    return jax.value_and_grad(_scaled_cost)(zero, ctrl, diffrax.RecursiveCheckpointAdjoint())
 
 
 @pytest.mark.parametrize("family", list(GRAD_FAMILIES))
@@ -530,13 +535,14 @@ def test_grad_and_forward_mode_match_central_differences(family):
     surface, reaching = GRAD_FAMILIES[family]
     ctrl = SlidingModeController(surface=surface, reaching=reaching)
     P = len(_parameters(ctrl))
-    h = FD_STEP * np.eye(P)
-    points = jnp.asarray(np.concatenate([np.zeros((1, P)), h, -h]))
-    values, grads = _reverse_at(points, ctrl)
-    values = np.asarray(values)
-    fd = (values[1 : P + 1] - values[P + 1 :]) / (2 * FD_STEP)
-    rev, fwd = np.asarray(grads[0]), np.asarray(_forward(jnp.zeros(P), ctrl))
+    eye = np.eye(P)
+    points = np.concatenate([np.zeros((P, P)), FD_STEP * eye, -FD_STEP * eye])
+    values, jvps = (np.asarray(a) for a in _forward_at(points, np.tile(eye, (3, 1)), ctrl))
+    value, rev = _reverse(ctrl)
+    fd = (values[P : 2 * P] - values[2 * P :]) / (2 * FD_STEP)
+    fwd, rev = jvps[:P], np.asarray(rev)
     names = [p for p, _ in _parameters(ctrl)]
+    np.testing.assert_allclose(float(value), values[0], rtol=1e-12)  # the same solve
     assert np.all(np.abs(fd) > 1e-6 * np.abs(values[0])), dict(zip(names, fd, strict=True))
     for mode, g in (("reverse", rev), ("forward", fwd)):
         err = np.abs(g - fd) / np.abs(fd)
