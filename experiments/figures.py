@@ -8,17 +8,37 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-JOINTS = ("s1 [m]", "s2 [m]", "s3 [m]", "θ1 [rad]", "θ2 [rad]", "θ3 [rad]")
-ERRORS = ("e s1 [m]", "e s2 [m]", "e s3 [m]", "e θ1 [rad]", "e θ2 [rad]", "e θ3 [rad]")
-FORCES = ("F11 [N]", "F21 [N]", "F12 [N]", "F22 [N]", "F13 [N]", "F23 [N]")
+
+def joints(n: int) -> tuple[str, ...]:
+    """Labels of an n-module arm's coordinates: s1..sn, θ1..θn."""
+    return (*(f"s{i} [m]" for i in range(1, n + 1)), *(f"θ{i} [rad]" for i in range(1, n + 1)))
+
+
+def errors(n: int) -> tuple[str, ...]:
+    return tuple(f"e {label}" for label in joints(n))
+
+
+def forces(n: int) -> tuple[str, ...]:
+    """Labels of the inputs F = (F11, F21, ..., F1n, F2n)."""
+    return tuple(f"F{a}{i} [N]" for i in range(1, n + 1) for a in (1, 2))
+
+
+JOINTS, ERRORS, FORCES = joints(3), errors(3), forces(3)
+
+
+def _modules(out) -> int:
+    return int(np.asarray(out["ref"].q0).size) // 2
+
+
 STYLE = {
     "smc": dict(color="tab:orange", label="trial-and-error SMC"),
     "gdsmc": dict(color="tab:blue", label="GD-SMC"),
 }
 
 
-def _grid(title):
-    fig, axes = plt.subplots(2, 3, figsize=(12, 6), sharex=True, constrained_layout=True)
+def _grid(title, n=3):
+    """Two rows of n panels (lengths, then angles; or each module's two inputs)."""
+    fig, axes = plt.subplots(2, n, figsize=(4 * n, 6), sharex=True, constrained_layout=True)
     fig.suptitle(title)
     for ax in axes[1]:
         ax.set_xlabel("time [s]")
@@ -40,11 +60,17 @@ def iterate_figures(out, path):
     ref = out["ref"]
     cmap = plt.get_cmap("viridis")
     snaps = out["snapshots"]
+    n = _modules(out)
     for name, fields, title, labels in (
-        ("fig3_gd_trajectories.png", "q", "Fig. 3: trajectories during gradient descent", JOINTS),
-        ("fig4_gd_errors.png", "e", "Fig. 4: tracking errors during gradient descent", ERRORS),
+        (
+            "fig3_gd_trajectories.png",
+            "q",
+            "Fig. 3: trajectories during gradient descent",
+            joints(n),
+        ),
+        ("fig4_gd_errors.png", "e", "Fig. 4: tracking errors during gradient descent", errors(n)),
     ):
-        fig, axes = _grid(title)
+        fig, axes = _grid(title, n)
         for k, (it, tr) in enumerate(snaps):
             ts, y = np.asarray(tr.ts), np.asarray(getattr(tr, fields))
             color = cmap(k / max(len(snaps) - 1, 1))
@@ -63,25 +89,26 @@ def iterate_figures(out, path):
 def comparison_figures(out, path):
     """Figures 5-8: both controllers, without and with disturbance."""
     ref = out["ref"]
+    n = _modules(out)
     for name, cond, field, title, labels in (
-        ("fig5_tracking.png", "nominal", "q", "Fig. 5: step tracking, no disturbance", JOINTS),
+        ("fig5_tracking.png", "nominal", "q", "Fig. 5: step tracking, no disturbance", joints(n)),
         (
             "fig6_tracking_disturbed.png",
             "disturbed",
             "q",
             "Fig. 6: step tracking, 40% band-limited noise",
-            JOINTS,
+            joints(n),
         ),
-        ("fig7_forces.png", "nominal", "F", "Fig. 7: actuator forces, no disturbance", FORCES),
+        ("fig7_forces.png", "nominal", "F", "Fig. 7: actuator forces, no disturbance", forces(n)),
         (
             "fig8_forces_disturbed.png",
             "disturbed",
             "F",
             "Fig. 8: actuator forces, 40% band-limited noise",
-            FORCES,
+            forces(n),
         ),
     ):
-        fig, axes = _grid(title)
+        fig, axes = _grid(title, n)
         for ctrl in ("smc", "gdsmc"):
             tr = out["trajs"][ctrl][cond]
             ts, y = np.asarray(tr.ts), np.asarray(getattr(tr, field))
@@ -106,7 +133,7 @@ def convergence_figure(out, path):
     for ax, field, unit in ((axes[1], "lam", "λ [1/s]"), (axes[2], "K", "K [N, N m]")):
         vals = np.asarray(h[field])
         for j in range(vals.shape[1]):
-            ax.plot(it, vals[:, j], label=JOINTS[j].split()[0])
+            ax.plot(it, vals[:, j], label=joints(_modules(out))[j].split()[0])
         ax.set_ylabel(unit)
         ax.set_yscale("log")
     axes[2].legend(fontsize=8, ncol=2)
