@@ -130,10 +130,11 @@ def convergence_figure(out, path):
     fig.suptitle("Gradient descent on λ and K (exact gradient)")
     axes[0].plot(it, h["cost"], "k.-")
     axes[0].set_ylabel("cost J")
+    names = [label.split()[0] for label in joints(_modules(out))]
     for ax, field, unit in ((axes[1], "lam", "λ [1/s]"), (axes[2], "K", "K [N, N m]")):
         vals = np.asarray(h[field])
         for j in range(vals.shape[1]):
-            ax.plot(it, vals[:, j], label=joints(_modules(out))[j].split()[0])
+            ax.plot(it, vals[:, j], label=names[j])
         ax.set_ylabel(unit)
         ax.set_yscale("log")
     axes[2].legend(fontsize=8, ncol=2)
