@@ -24,17 +24,20 @@ def _release_compiled_programs():
 # each worker takes whole modules in this order, so the two finish close together rather
 # than one starting the longest module last. Modules not listed follow in their own order.
 SLOWEST_FIRST = (
-    "test_tune",
     "test_smc_family",
-    "test_soromox",
     "test_simulate",
-    "test_gradients",
+    "test_soromox",
     "test_sweep",
-    "test_rosenbrock",
     "test_n_modules",
-    "test_robustness_sweep",
     "test_conditions",
+    "test_tune",
+    "test_robustness_sweep",
+    "test_gradients",
+    "test_rosenbrock",
     "test_reproduce_paper",
+    "test_dynamics",
+    "test_controllers",
+    "test_precision",
 )
 
 

@@ -220,22 +220,61 @@ def test_user_plant_sweeps(plant_sweep):
     np.testing.assert_allclose(res.metrics["cost"][2], float(by_hand), rtol=1e-9)
 
 
-def test_user_plant_robust_tunes(plant_sweep):
-    """Two steps of robust tuning on the drawn plants: the iterate moves and the
-    resampled cost at the start is the sweep's mean over the same samples."""
-    name, cond, key, _ = plant_sweep
-    r = gdsmc.tune(
-        CARTS, CTRL, REF, T1, steps=2, conditions=cond, batch=3, key=key,
-        progress=False, workers=1, **KW,
-    )  # fmt: skip
+ROBUST = dict(batch=3, steps=2, key=jax.random.key(11), progress=False, workers=1, **KW)
+ROBUST_CONDITIONS = gdsmc.Conditions(uncertainty=0.3, noise_level=0.4)
+
+
+@pytest.fixture(scope="module")
+def resampled():
+    return gdsmc.tune(CARTS, CTRL, REF, T1, conditions=ROBUST_CONDITIONS, **ROBUST)
+
+
+def test_user_plant_robust_tunes(resampled):
+    """Two steps of robust tuning on the user's perturbed plants with 40% input noise: the
+    iterate moves, and iteration k's batch is exactly `sweep(n=batch, key=fold_in(key,
+    k))`'s samples at iteration k's gains, with the noise calibrated once at the initial
+    gains: checked at the start (k = 0) and after the first accepted step (k = 1: the
+    default Armijo rule compares its trial on batch 0, then evaluates batch 1). With
+    `test_user_plant_sweeps` (a sweep's sample is the drawn plant under the nominal model,
+    run by hand) this pins tune's controller model to the nominal plant. (One condition
+    model: tune and sweep draw through the same `Conditions.draw`, whose `sampler` path
+    `test_user_plant_sweeps` checks.)"""
+    r = resampled
     assert r.message == "completed 2 iterations", r.message
     assert np.all(np.isfinite(r.history["cost"]))
-    assert not np.array_equal(r.history["K"][-1], r.history["K"][0])
-    res = gdsmc.sweep(
-        CARTS, CTRL, REF, T1, n=3, key=jax.random.fold_in(key, 0), conditions=cond,
-        workers=1, **KW,
+    for name in ("lam", "K"):
+        assert not np.array_equal(r.history[name][-1], r.history[name][0]), name
+    calibrated = ROBUST_CONDITIONS.calibrated(CARTS, CTRL, REF, T1, **KW)
+    for k in (0, 1):
+        ctrl = eqx.tree_at(
+            lambda c: (c.lam, c.K),
+            CTRL,
+            (jnp.asarray(r.history["lam"][k]), jnp.asarray(r.history["K"][k])),
+        )
+        res = gdsmc.sweep(
+            CARTS, ctrl, REF, T1, n=ROBUST["batch"], key=jax.random.fold_in(ROBUST["key"], k),
+            conditions=calibrated, workers=1, **KW,
+        )  # fmt: skip
+        assert np.all(res.ok)
+        mean = float(np.mean(res.metrics["cost"]))
+        print(f"iteration {k}: tune {r.history['cost'][k]:.12g}, sweep {mean:.12g}")
+        np.testing.assert_allclose(r.history["cost"][k], mean, rtol=1e-6)
+
+
+def test_robust_tuning_fixed_sample_is_deterministic(resampled):
+    """resample=False keeps one sample: with the gains held (learning rate 0), every
+    iteration evaluates exactly the same objective, whose first sample is the resampled
+    run's first one; `resample` and the optimizer live outside the compiled objective, so
+    nothing is retraced (the resampled run traced the gradient and the line search's
+    cost-only program)."""
+    r = gdsmc.tune(
+        CARTS, CTRL, REF, T1, conditions=ROBUST_CONDITIONS, resample=False,
+        optimizer=optax.sgd(0.0), **ROBUST,
     )  # fmt: skip
-    np.testing.assert_allclose(r.history["cost"][0], res.metrics["cost"].mean(), rtol=1e-6)
+    assert np.all(np.isfinite(r.history["cost"]))
+    np.testing.assert_array_equal(r.history["cost"], np.full(3, r.initial_cost))
+    assert resampled.traces <= 2 and r.traces == 0
+    np.testing.assert_allclose(r.initial_cost, resampled.initial_cost, rtol=1e-12)
 
 
 # --- the objective in a user's own loop -------------------------------------------------------

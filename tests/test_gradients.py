@@ -3,9 +3,11 @@
 differences: what `gdsmc.tune` descends (tests/test_tune.py tests the loop itself).
 
 Compile budget: every closed-loop gradient compiles for tens of seconds on a CPU, so this
-module keeps three configurations that between them cover every factor, on one grid `TS`
+module keeps two configurations that between them cover every factor, on one grid `TS`
 (101 points on [0, T1 = 0.5 s]).
 """
+
+import functools
 
 import diffrax
 import equinox as eqx
@@ -80,29 +82,32 @@ def value_and_jvp_forward(theta, v, base, plant, model, disturbance, solver):
     return c, ok, dc
 
 
-# Three configurations cover every factor (each one costs tens of seconds to compile):
-# the paper's protocol; PID surface, noise and the perturbed plant at once (adaptive
-# `Tsit5`, the noisy default); and the sat law.
-#
-# sat is checked on the fixed-step solver: its vector field has a kink at |S| = φ, and in
-# an adaptive step across the kink the sensitivity has a first-order local error while the
-# solution, which the step-size controller watches, has a second-order one, so the
-# adaptive solve's derivative converges to the true one only like ~√rtol (measured on this
-# case: 4e-5, 1.7e-5, 7e-6 relative at rtol 1e-9, 1e-10, 1e-11), not to 1e-5 at a usable
-# tolerance. On a fixed grid there is no such error: the derivative is that of the
-# computed cost, and central differences confirm it to ~1e-7.
+# Two configurations: the paper's protocol (Rodas5P, the default solver, on the certain
+# arm) in forward mode, what `tune` descends; and the PID surface, noise and the perturbed
+# plant at once (adaptive `Tsit5`, the noisy default) in both modes. Reverse mode through
+# Rodas5P (its W-matvec's second derivatives transposed: by far the longest compile in
+# the suite on the arm) is checked against central differences on a user's plant in
+# tests/test_conditions.py (`Objective(..., gradient="reverse")`). The "sat" law, whose
+# kink at |S| = φ an adaptive solve's sensitivity resolves only like ~√rtol, is checked
+# on the fixed-step solver, on the perturbed arm, in tests/test_smc_family.py (the
+# linear + constant family).
 GRAD_CASES = {
-    "pd-tanh-clean-certain": dict(surface="pd", switching="tanh", noise=False, perturbed=False),
-    "pid-tanh-noise-perturbed": dict(surface="pid", switching="tanh", noise=True, perturbed=True),
-    "pid-sat-clean-perturbed-fixedstep": dict(
-        surface="pid", switching="sat", noise=False, perturbed=True, solver=gdsmc.FixedStep(1e-4)
+    "pd-tanh-clean-certain": dict(
+        surface="pd", switching="tanh", noise=False, perturbed=False, reverse=False
+    ),
+    "pid-tanh-noise-perturbed": dict(
+        surface="pid", switching="tanh", noise=True, perturbed=True, reverse=True
     ),
 }
+REVERSE_CASES = [name for name, spec in GRAD_CASES.items() if spec["reverse"]]
 
 
-@pytest.fixture(scope="module", params=list(GRAD_CASES))
-def grad_case(request):
-    spec = GRAD_CASES[request.param]
+@functools.cache
+def _case(case):
+    """The derivatives of J along a random direction and one coordinate: forward mode,
+    central differences of its cost, and, for a reverse case, jax.grad (whose largest
+    entry picks the coordinate; else log λ of s1)."""
+    spec = GRAD_CASES[case]
     base = gdsmc.SlidingModeController(
         lam=jnp.full(6, 5.0),
         K=jnp.asarray(K_WORKING),
@@ -116,44 +121,60 @@ def grad_case(request):
     # Not exactly the working gains, so no two λ (or K) entries coincide.
     theta = jnp.log(jnp.concatenate([jnp.full(6, 5.0), jnp.asarray(K_WORKING)]))
     theta = theta + 0.1 * jax.random.uniform(jax.random.key(3), (12,), minval=-1.0, maxval=1.0)
-    (c, ok), g = value_and_grad_reverse(theta, *args)
-    assert bool(ok)
-
+    out = {"name": case, "directions": {}}
+    i = 0
+    if spec["reverse"]:
+        (c, ok), g = value_and_grad_reverse(theta, *args)
+        assert bool(ok)
+        out.update(cost=float(c), grad=np.asarray(g))
+        i = int(jnp.argmax(jnp.abs(g)))
     v = jax.random.normal(jax.random.key(4), (12,))
     v = v / jnp.linalg.norm(v)
-    i = int(jnp.argmax(jnp.abs(g)))
     directions = {"random": v, f"coordinate {i}": jnp.zeros(12).at[i].set(1.0)}
-    out = {"name": request.param, "cost": float(c), "grad": np.asarray(g), "directions": {}}
     for name, d in directions.items():
         c0, ok0, jvp = value_and_jvp_forward(theta, d, *args)
         cp, okp, _ = value_and_jvp_forward(theta + FD_H * d, d, *args)
         cm, okm, _ = value_and_jvp_forward(theta - FD_H * d, d, *args)
         assert bool(ok0 & okp & okm)
         fd = float((cp - cm) / (2 * FD_H))
-        out["directions"][name] = dict(
-            reverse=float(g @ d), forward=float(jvp), fd=fd, cost_forward=float(c0)
-        )
-        print(
-            f"{request.param}, {name}: d/dθ J = {float(g @ d):.10g} (reverse), "
-            f"{float(jvp):.10g} (forward), {fd:.10g} (FD); relative errors vs FD: "
-            f"{rel_err(float(g @ d), fd):.1e}, {rel_err(float(jvp), fd):.1e}"
-        )
+        row = dict(forward=float(jvp), fd=fd, cost_forward=float(c0))
+        if spec["reverse"]:
+            row["reverse"] = float(out["grad"] @ d)
+        out["directions"][name] = row
+        print(f"{case}, {name}: " + ", ".join(f"{k} {x:.10g}" for k, x in row.items()))
     return out
 
 
+@pytest.fixture(scope="module", params=list(GRAD_CASES))
+def grad_case(request):
+    return _case(request.param)
+
+
+@pytest.fixture(scope="module", params=REVERSE_CASES)
+def reverse_case(request):
+    return _case(request.param)
+
+
 def test_gradient_check_is_meaningful(grad_case):
-    """Every direction tested has a derivative well above the FD resolution, and the
-    random direction mixes all twelve gains."""
-    g = grad_case["grad"]
-    assert np.all(np.isfinite(g)) and np.all(g != 0)
+    """Every direction tested has a derivative far above the FD resolution (~rtol / h =
+    1e-5 of the cost)."""
     for name, d in grad_case["directions"].items():
+        assert abs(d["fd"]) > 1e-2 * d["cost_forward"], (name, d)
+
+
+def test_reverse_gradient_is_meaningful(reverse_case):
+    """jax.grad has no zero entry, the coordinate tested is its largest, the random
+    direction mixes all twelve gains, and the jvp's forward pass is the same solve."""
+    g = reverse_case["grad"]
+    assert np.all(np.isfinite(g)) and np.all(g != 0)
+    for name, d in reverse_case["directions"].items():
         assert abs(d["reverse"]) > 1e-3 * np.linalg.norm(g), name
         # The forward pass of the jvp is the same solve, to the solver's tolerance.
-        assert rel_err(d["cost_forward"], grad_case["cost"]) < 1e-8
+        assert rel_err(d["cost_forward"], reverse_case["cost"]) < 1e-8
 
 
-def test_reverse_mode_gradient_matches_fd(request, grad_case):
-    for name, d in grad_case["directions"].items():
+def test_reverse_mode_gradient_matches_fd(reverse_case):
+    for name, d in reverse_case["directions"].items():
         assert rel_err(d["reverse"], d["fd"]) < GRAD_RTOL, (name, d)
 
 
@@ -162,7 +183,7 @@ def test_forward_mode_gradient_matches_fd(grad_case):
         assert rel_err(d["forward"], d["fd"]) < GRAD_RTOL, (name, d)
 
 
-def test_forward_and_reverse_mode_agree(request, grad_case):
+def test_forward_and_reverse_mode_agree(reverse_case):
     # Both differentiate the same discrete solve, up to how it resolves its steps.
-    for name, d in grad_case["directions"].items():
+    for name, d in reverse_case["directions"].items():
         assert rel_err(d["forward"], d["reverse"]) < 1e-7, (name, d)

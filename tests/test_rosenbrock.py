@@ -1,7 +1,8 @@
 """Tests of the Rosenbrock solvers (`gdsmc.rosenbrock`) against truth: empirical orders
 of convergence and of the error estimate on problems with known solutions, L-stability on
-a very stiff problem, agreement with a tight-tolerance solve of gdsmc's closed loop, and
-forward-mode gradients against central finite differences.
+a very stiff problem, and agreement with a tight-tolerance solve of gdsmc's closed loop.
+Forward- and reverse-mode gradients through Rodas5P (the default solver) are checked
+against central differences in tests/test_gradients.py.
 
 The orders check the tableaus (copied from OrdinaryDiffEq.jl): a wrong digit in a
 coefficient breaks an order condition and shows up as a lower observed order.
@@ -256,34 +257,3 @@ def test_closed_loop_against_tight_reference():
     assert np.max(np.abs(np.asarray(traj.q - ref.q))) < 1e-5
     assert np.max(np.abs(np.asarray(traj.qd - ref.qd))) < 1e-4
     assert int(traj.stats["num_steps"]) < 300
-
-
-def test_forward_gradient_matches_finite_differences():
-    """d cost / d K through `simulate(..., adjoint=ForwardMode())` (what `tune` uses), one
-    directional derivative per gain, against central differences of the same compiled
-    function (`jax.jvp` also returns the cost: one compilation for both)."""
-
-    def cost(Kg):
-        traj = gdsmc.simulate(
-            ARM,
-            _smc(Kg),
-            REF,
-            0.5,
-            ts=TS[:51],
-            solver=Rodas5P(),
-            rtol=1e-9,
-            atol=1e-11,
-            adjoint=diffrax.ForwardMode(),
-            throw=False,
-        )
-        return jnp.sum((traj.q - REF.qf[None]) ** 2) * (TS[1] - TS[0])
-
-    cost_and_derivative = eqx.filter_jit(lambda Kg, v: jax.jvp(cost, (Kg,), (v,)))
-    for i in (0, 3):  # an s gain and a θ gain
-        e = np.eye(6)[i]
-        eps = 1e-4 * K[i]
-        _, grad = cost_and_derivative(jnp.asarray(K), jnp.asarray(e))
-        plus, _ = cost_and_derivative(jnp.asarray(K + eps * e), jnp.asarray(e))
-        minus, _ = cost_and_derivative(jnp.asarray(K - eps * e), jnp.asarray(e))
-        fd = (float(plus) - float(minus)) / (2 * eps)
-        assert abs(float(grad) - fd) < 1e-4 * abs(fd), (i, float(grad), fd)

@@ -21,8 +21,11 @@ values of `ts` are array data and recompile nothing:
 - `FixedStep(1e-3)` (RK4, control held over each step) with "sign" and with "tanh",
   t1 = 0.5 s;
 - the default solver with band-limited noise, t1 = 0.1 s, and its jit+vmap batch;
-- Tsit5 with max_steps = 50 (the failure test);
-- the reverse-mode gradient of the `_tight` run.
+- Tsit5 with max_steps = 50 (the failure test).
+
+The gradients of the closed loop are checked in tests/test_gradients.py (λ, K; reverse and
+forward mode, Rodas5P and Tsit5, against finite differences) and tests/test_smc_family.py
+(every parameter of every surface and reaching law, φ included).
 """
 
 import math
@@ -701,30 +704,3 @@ def test_jit_and_vmap_over_noise_keys(noise, noisy_run):
     loud = eqx.tree_at(lambda d: d.power, batch, batch.power.at[2].multiply(1e12))
     with pytest.raises(RuntimeError, match=r"closed-loop solve failed"):
         jax.block_until_ready(batched(loud))
-
-
-def _loss(ctrl):  # not jitted: reuses the compiled `_tight` solve
-    return jnp.mean(run_tight(PLANT, ctrl, model=ARM).e ** 2)
-
-
-def test_grad_wrt_gains_matches_central_difference():
-    """Reverse mode through the solve, wrt every gain, vs central differences of mean(e²)
-    (perturbed plant, tight tolerances so that the discretisation error is far below h)."""
-    ctrl = smc()
-    grad = eqx.filter_jit(eqx.filter_grad(_loss))(ctrl)
-    loss = _loss
-    for leaf in jax.tree_util.tree_leaves(grad):
-        assert np.all(np.isfinite(_np(leaf)))
-    for name, index in [("lam", ()), ("K", 0), ("K", 3), ("phi", ())]:
-        value = getattr(ctrl, name)
-        h = 1e-5 * abs(float(value[index]))
-
-        def shifted(d, name=name, value=value, index=index):
-            return eqx.tree_at(lambda c: getattr(c, name), ctrl, value.at[index].add(d))
-
-        fd = float(loss(shifted(h)) - loss(shifted(-h))) / (2 * h)
-        ad = float(getattr(grad, name)[index])
-        rel = abs(ad - fd) / abs(fd)
-        print(f"\nd mean(e²)/d {name}[{index}]: AD {ad:.10g}, FD {fd:.10g}, rel {rel:.1e}")
-        assert abs(ad) > 0
-        np.testing.assert_allclose(ad, fd, rtol=1e-4, err_msg=f"{name}[{index}]")

@@ -470,19 +470,27 @@ def test_controller_state_is_integrated_by_every_solver(solver):
 # Each surface and each reaching law once, on the arm's step test, under sample-and-hold
 # RK4 (dt = 0.1 ms, inside the loop's explicit stability limit): on a fixed grid the
 # derivative is that of the computed cost, so central differences confirm it to ~1e-8,
-# with no adaptive-step noise.
+# with no adaptive-step noise. The paper's law runs with "sat" on the ±20% perturbed arm
+# (the controller's model the nominal one): the kink of sat at |S| = φ, which an adaptive
+# solve's sensitivity resolves only like ~√rtol, and the model error, both in the gradient.
 K_ARM = jnp.array([20.0, 20, 20, 0.5, 0.5, 0.5])
 GRAD_FAMILIES = {
-    "linear+constant": (LinearSurface(5.0), ConstantRate(K_ARM, 0.2)),
-    "pid+exponential": (gdsmc.PIDSurface(5.0), ExponentialRate(K_ARM, 2.0, 0.2)),
-    "terminal+power": (TerminalSurface(3.0, 0.6, 1e-2), gdsmc.PowerRate(K_ARM, 0.5, 0.2, eps=1e-2)),
+    "linear+constant": (LinearSurface(5.0), ConstantRate(K_ARM, 0.2, "sat"), PERTURBED),
+    "pid+exponential": (gdsmc.PIDSurface(5.0), ExponentialRate(K_ARM, 2.0, 0.2), ARM),
+    "terminal+power": (
+        TerminalSurface(3.0, 0.6, 1e-2),
+        gdsmc.PowerRate(K_ARM, 0.5, 0.2, eps=1e-2),
+        ARM,
+    ),
     "fast-terminal+super-twisting": (
         gdsmc.FastTerminalSurface(4.0, 1.0, 0.6, 1e-2),
         SuperTwisting(K_ARM, 2 * K_ARM, 0.2, eps=1e-2),
+        ARM,
     ),
     "nonsingular-terminal+adaptive": (
         gdsmc.NonsingularTerminalSurface(2.0, 1.5, 1e-2),
         AdaptiveRate(K_ARM, 50.0, 1.0, 0.2),
+        ARM,
     ),
 }
 GRAD_T1, GRAD_DT, FD_STEP = 0.3, 1e-4, 1e-4
@@ -497,8 +505,9 @@ def _parameters(ctrl):
     ]
 
 
-def _scaled_cost(s, ctrl, adjoint):
-    """The tracking cost with parameter i scaled by exp(s_i) (a log-space direction)."""
+def _scaled_cost(s, ctrl, plant, adjoint):
+    """The tracking cost with parameter i scaled by exp(s_i) (a log-space direction), on
+    `plant` under the nominal arm as the controller's model."""
     paths = [p for p, _ in _parameters(ctrl)]
 
     def where(c):
@@ -508,37 +517,38 @@ def _scaled_cost(s, ctrl, adjoint):
         where, ctrl, [x * jnp.exp(si) for x, si in zip(where(ctrl), s, strict=True)]
     )
     traj = gdsmc.simulate(
-        ARM, scaled, REF, GRAD_T1, solver=gdsmc.FixedStep(GRAD_DT), adjoint=adjoint
+        plant, scaled, REF, GRAD_T1, model=ARM, solver=gdsmc.FixedStep(GRAD_DT), adjoint=adjoint
     )
     return gdsmc.TrackingCost()(traj, REF)
 
 
 @eqx.filter_jit
-def _forward_at(points, tangents, ctrl):
+def _forward_at(points, tangents, ctrl, plant):
     """(cost, jvp) at each (point, tangent) pair, in one forward-mode program: the basis
     tangents at s = 0 give the gradient, the ±h points the central differences."""
 
     def jvp(s, v):
-        return jax.jvp(lambda x: _scaled_cost(x, ctrl, diffrax.ForwardMode()), (s,), (v,))
+        return jax.jvp(lambda x: _scaled_cost(x, ctrl, plant, diffrax.ForwardMode()), (s,), (v,))
 
     return jax.vmap(jvp)(points, tangents)
 
 
 @eqx.filter_jit
-def _reverse(ctrl):
+def _reverse(ctrl, plant):
     zero = jnp.zeros(len(_parameters(ctrl)))
-    return jax.value_and_grad(_scaled_cost)(zero, ctrl, diffrax.RecursiveCheckpointAdjoint())
+    adjoint = diffrax.RecursiveCheckpointAdjoint()
+    return jax.value_and_grad(_scaled_cost)(zero, ctrl, plant, adjoint)
 
 
 @pytest.mark.parametrize("family", list(GRAD_FAMILIES))
 def test_grad_and_forward_mode_match_central_differences(family):
-    surface, reaching = GRAD_FAMILIES[family]
+    surface, reaching, plant = GRAD_FAMILIES[family]
     ctrl = SlidingModeController(surface=surface, reaching=reaching)
     P = len(_parameters(ctrl))
     eye = np.eye(P)
     points = np.concatenate([np.zeros((P, P)), FD_STEP * eye, -FD_STEP * eye])
-    values, jvps = (np.asarray(a) for a in _forward_at(points, np.tile(eye, (3, 1)), ctrl))
-    value, rev = _reverse(ctrl)
+    values, jvps = (np.asarray(a) for a in _forward_at(points, np.tile(eye, (3, 1)), ctrl, plant))
+    value, rev = _reverse(ctrl, plant)
     fd = (values[P : 2 * P] - values[2 * P :]) / (2 * FD_STEP)
     fwd, rev = jvps[:P], np.asarray(rev)
     names = [p for p, _ in _parameters(ctrl)]

@@ -1,6 +1,6 @@
 """gdsmc.tune itself (PAPER.md §3): it lowers the cost, FD mode agrees with autodiff,
-rejected steps, checkpoints, no retrace, robust (batched) tuning, bad input. The gradients
-it descends are checked against finite differences in tests/test_gradients.py.
+rejected steps, checkpoints, no retrace, bad input. Robust tuning is tested in
+tests/test_conditions.py, the gradients tune descends in tests/test_gradients.py.
 
 Compile budget. Every closed-loop solve compiles for tens of seconds on a CPU (`tune`
 compiles its objective once per problem structure, across calls), so this module keeps
@@ -14,7 +14,6 @@ import os
 import shutil
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -24,20 +23,12 @@ import gdsmc
 
 ARM = gdsmc.ContinuumArm()
 REF = gdsmc.default_step(ARM)
-PERTURBED = gdsmc.ContinuumArm(ARM.params.perturbed(jax.random.key(1), 0.2))
 T1 = 0.5
 TS = np.linspace(0.0, T1, 101)
 K_WORKING = np.array([20.0, 20, 20, 0.5, 0.2, 0.1])
 WORKING = gdsmc.SlidingModeController(lam=5.0, K=jnp.asarray(K_WORKING), phi=0.2)
 # Ten times too soft everywhere: tuning has a lot to gain.
 POOR = gdsmc.SlidingModeController(lam=1.0, K=jnp.asarray(K_WORKING / 10), phi=0.2)
-
-
-COST = gdsmc.TrackingCost()
-
-
-def rel_err(a, b):
-    return float(abs(a - b) / abs(b))
 
 
 # --- tune ------------------------------------------------------------------------------------
@@ -140,17 +131,6 @@ def two_steps(**kwargs):
     return gdsmc.tune(
         ARM, POOR, REF, T1, optimizer=optax.sgd(LR), steps=2, bounds={"lam": LAM_BOUNDS}, **kw
     )
-
-
-def test_workers_change_nothing_but_rounding(tuned):
-    """Two iterations with all 12 tangents in one program land where the two 6-tangent
-    halves side by side did (the same derivatives; the programs' shapes differ, so equal to
-    rounding, not bit for bit)."""
-    r = tuned["result"]
-    one = two_steps(workers=1)
-    np.testing.assert_allclose(one.history["cost"], r.history["cost"][:3], rtol=1e-12)
-    for name in ("lam", "K"):
-        np.testing.assert_allclose(one.history[name], r.history[name][:3], rtol=1e-12)
 
 
 def test_fd_mode_agrees_with_autodiff(tuned):
@@ -299,81 +279,23 @@ def test_nan_steps_are_rejected_then_tuning_stops():
     assert r.best_cost == h["cost"][1]
 
 
-# --- robust tuning ----------------------------------------------------------------------
-
-# θ gains of 1 (not the working 0.5, 0.2, 0.1): with the nominal model on a ±20% arm and
-# 40% noise, the softer θ3 loop leaves the admissible set on some samples.
-ROBUST_CTRL = gdsmc.SlidingModeController(lam=5.0, K=jnp.array([20.0, 20, 20, 1, 1, 1]), phi=0.2)
-ROBUST = dict(batch=2, uncertainty=0.2, noise_level=0.4, steps=2, key=jax.random.key(7))
-
-
-@pytest.fixture(scope="module")
-def resampled():
-    return gdsmc.tune(ARM, ROBUST_CTRL, REF, T1, resample=True, **ROBUST, **TUNE_KW)
-
-
-def test_robust_tuning_resampled(resampled):
-    r = resampled
-    assert r.message == "completed 2 iterations"
-    assert np.all(np.isfinite(r.history["cost"]))
-    for name in ("lam", "K"):
-        g = r.history[name]
-        assert np.all(np.isfinite(g)) and np.all(g > 0)
-        assert not np.array_equal(g[-1], g[0])  # it moved
-
-
-def test_robust_batches_are_the_sweeps_samples(resampled):
-    """The contract between tune and sweep: iteration k's batch is exactly
-    `sweep(n=batch, key=fold_in(key, k))`'s samples, at iteration k's gains, with the same
-    noise calibration (at the initial gains) and the nominal arm as the controller's
-    model. Checked at the start (k = 0) and after the first accepted step (k = 1: the
-    default Armijo rule compares its trial on batch 0, then evaluates batch 1). With
-    tests/test_conditions.py (a sweep's sample is the drawn plant under the nominal model,
-    run by hand), this pins tune's controller model to the nominal arm too."""
-    r = resampled
-    for k in (0, 1):
-        ctrl = eqx.tree_at(
-            lambda c: (c.lam, c.K),
-            ROBUST_CTRL,
-            (jnp.asarray(r.history["lam"][k]), jnp.asarray(r.history["K"][k])),
-        )
-        # the noise is calibrated at the initial controller: pass that one's calibration
-        noise_std = gdsmc.Conditions(0.2, 0.4).calibrated(ARM, ROBUST_CTRL, REF, T1, ts=TS)
-        res = gdsmc.sweep(
-            ARM, ctrl, REF, T1, n=ROBUST["batch"], key=jax.random.fold_in(ROBUST["key"], k),
-            conditions=noise_std, cost=COST, ts=TS, workers=2,
-        )  # fmt: skip
-        assert np.all(res.ok)
-        mean = float(np.mean(res.metrics["cost"]))
-        print(f"iteration {k}: tune {r.history['cost'][k]:.12g}, sweep {mean:.12g}")
-        assert rel_err(r.history["cost"][k], mean) < 1e-6
-
-
-def test_robust_tuning_fixed_sample_is_deterministic(resampled):
-    """resample=False keeps one sample: with the gains held (learning rate 0), every
-    iteration evaluates exactly the same objective; and its first sample is the resampled
-    run's first one."""
-    r = gdsmc.tune(
-        ARM, ROBUST_CTRL, REF, T1, resample=False, optimizer=optax.sgd(0.0), **ROBUST, **TUNE_KW
-    )
-    assert np.all(np.isfinite(r.history["cost"]))
-    np.testing.assert_array_equal(r.history["cost"], np.full(3, r.initial_cost))
-    # `resample` and the optimizer live outside the compiled objective: no retrace (the
-    # resampled run traced the gradient and the line search's cost-only program).
-    assert resampled.traces <= 2 and r.traces == 0
-    np.testing.assert_allclose(r.initial_cost, resampled.initial_cost, rtol=1e-12)
+# Robust (batched) tuning, its batches against the sweep's samples and the fixed-sample
+# mode are tested on a user's plant in tests/test_conditions.py (the same code path for
+# every plant; the arm's programs compile several times longer).
 
 
 # --- the default step rule ----------------------------------------------------------------
 
 
 def test_default_tuner_converges_from_a_poor_start():
-    """Issue 15's poor start, with nothing but `steps` set: λ = 0.8, K = 0.05 on every
+    """Issue 15's poor start, with nothing but `steps` set (and the module's 101-point
+    save grid, so the compiled gradient is `tuned`'s): λ = 0.8, K = 0.05 on every
     coordinate, φ = 0.5, the 2 s step test, `TrackingCost()`. The default (gradient
     descent with an Armijo line search) must reach half the initial cost in 25 steps
     (the old default sgd(0.5) reached 0.84x), and lower it at every accepted step."""
     poor = gdsmc.SlidingModeController(lam=0.8, K=jnp.full(6, 0.05), phi=0.5)
-    r = gdsmc.tune(ARM, poor, REF, 2.0, steps=25, progress=False)
+    ts = np.linspace(0.0, 2.0, TS.size)
+    r = gdsmc.tune(ARM, poor, REF, 2.0, steps=25, ts=ts, progress=False, workers=2)
     cost = r.history["cost"]
     print(f"poor start: {cost[-1] / cost[0]:.3f} of the initial cost after 25 steps")
     assert r.message == "completed 25 iterations"
