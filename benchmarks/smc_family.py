@@ -2,12 +2,15 @@
 paper's SMC in one run (the families and parameters of experiments/compare_controllers.py,
 at their hand-picked gains).
 
-    python benchmarks/smc_family.py [--t1 10] [--repeats 5] [--out benchmarks/smc_family.json]
+    python benchmarks/smc_family.py [--t1 10] [--repeats 5] [--gradient {forward,reverse}]
+                                    [--out benchmarks/smc_family.json]
 
 Forward: `gdsmc.simulate` with the default solver (Rodas5P), rtol 1e-6. Gradient:
 `gdsmc.Objective(..., tunable=<the experiment's paths>).value_and_grad`, what `gdsmc.tune`
 calls each step: forward mode, one tangent per tuned parameter per coordinate (the paper
-SMC: λ, K, 12 tangents), in `workers` groups side by side. Everything is compiled first,
+SMC: λ, K, 12 tangents), in `workers` groups side by side; `--gradient reverse`: every
+family's, the paper SMC's included, in reverse mode (one program, its cost independent of
+the parameter count). Everything is compiled first,
 then the calls are timed interleaved. Medians over
 `repeats` calls; ratio = paper SMC time / family time (> 1: the
 family is faster; the target is ≥ 0.5, within 2x).
@@ -29,7 +32,7 @@ HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "experiments"))
 
 
-def measure(t1: float, repeats: int) -> dict:
+def measure(t1: float, repeats: int, gradient: str = "forward") -> dict:
     """Compile every family's forward solve and gradient first, then time them
     interleaved (each repeat runs every family once), so that a load change on a shared
     machine falls on all of them alike."""
@@ -44,7 +47,7 @@ def measure(t1: float, repeats: int) -> dict:
     ref = gdsmc.default_step(arm)
     calls, out = {}, {}
     for name, (ctrl, paths) in cc.families().items():
-        objective = gdsmc.Objective(arm, ctrl, ref, t1, tunable=paths)
+        objective = gdsmc.Objective(arm, ctrl, ref, t1, tunable=paths, gradient=gradient)
         params = objective.params
         calls[name] = {
             "forward": lambda c=ctrl: gdsmc.simulate(arm, c, ref, t1).q,
@@ -99,15 +102,17 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--t1", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
     ap.add_argument("--out", default=str(HERE / "smc_family.json"))
     args = ap.parse_args()
-    measured = measure(args.t1, args.repeats)
+    measured = measure(args.t1, args.repeats, args.gradient)
     recs = records(measured)
     for r in recs:
         print(f"{r['name']:52s} ratio {r['ratio']:.2f}")
     out = pathlib.Path(args.out)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    payload = {"t1": args.t1, "repeats": args.repeats, "measured": measured, "records": recs}
+    payload = {"t1": args.t1, "repeats": args.repeats, "gradient": args.gradient}
+    payload.update(measured=measured, records=recs)
     tmp.write_text(json.dumps(payload, indent=2) + "\n")
     os.replace(tmp, out)
     print(f"wrote {out}")

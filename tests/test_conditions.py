@@ -2,9 +2,10 @@
 public tuning pieces (`gdsmc.Objective`, checkpoints) apart from `tune`.
 
 A user's own plant: two carts on nonlinear springs, fully actuated, with a `perturbed`
-method; the same plant drawn by a user `sampler`. Both sweep and robust-tune. Short
-horizon (1 s, 51 saved points) and one controller structure, so the module compiles a few
-small programs only.
+method; the same plant drawn by a user `sampler`. Both sweep; robust tuning with input
+noise (gdsmc's one test of tune's batches against the sweep's samples) on the perturbed
+plants. Short horizon (1 s, 51 saved points) and one controller structure, so the module
+compiles a few small programs only.
 """
 
 import equinox as eqx
