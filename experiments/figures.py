@@ -23,9 +23,6 @@ def forces(n: int) -> tuple[str, ...]:
     return tuple(f"F{a}{i} [N]" for i in range(1, n + 1) for a in (1, 2))
 
 
-JOINTS, ERRORS, FORCES = joints(3), errors(3), forces(3)
-
-
 def _modules(out) -> int:
     return int(np.asarray(out["ref"].q0).size) // 2
 
