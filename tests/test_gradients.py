@@ -44,7 +44,7 @@ COST = gdsmc.TrackingCost()
 NOISE_STD = jnp.array([1.0, 1.0, 1.0, 0.05, 0.02, 0.01])
 
 
-def closed_loop_cost(theta, base, plant, model, disturbance, solver, adjoint):
+def closed_loop_cost(theta, base, plant, model, disturbance, adjoint):
     """J(log λ (6), log K (6)): the cost of the closed loop with those gains."""
     ctrl = eqx.tree_at(lambda c: (c.lam, c.K), base, (jnp.exp(theta[:6]), jnp.exp(theta[6:])))
     traj = gdsmc.simulate(
@@ -55,7 +55,6 @@ def closed_loop_cost(theta, base, plant, model, disturbance, solver, adjoint):
         model=model,
         disturbance=disturbance,
         ts=TS,
-        solver=solver,
         adjoint=adjoint,
         throw=False,
         **GRAD_TOLS,
@@ -64,19 +63,19 @@ def closed_loop_cost(theta, base, plant, model, disturbance, solver, adjoint):
 
 
 @eqx.filter_jit
-def value_and_grad_reverse(theta, base, plant, model, disturbance, solver):
+def value_and_grad_reverse(theta, base, plant, model, disturbance):
     """jax.grad through diffrax's RecursiveCheckpointAdjoint (reverse mode)."""
     return jax.value_and_grad(closed_loop_cost, has_aux=True)(
-        theta, base, plant, model, disturbance, solver, diffrax.RecursiveCheckpointAdjoint()
+        theta, base, plant, model, disturbance, diffrax.RecursiveCheckpointAdjoint()
     )
 
 
 @eqx.filter_jit
-def value_and_jvp_forward(theta, v, base, plant, model, disturbance, solver):
+def value_and_jvp_forward(theta, v, base, plant, model, disturbance):
     """The directional derivative along v by jax.jvp through diffrax's ForwardMode."""
 
     def f(th):
-        return closed_loop_cost(th, base, plant, model, disturbance, solver, diffrax.ForwardMode())
+        return closed_loop_cost(th, base, plant, model, disturbance, diffrax.ForwardMode())
 
     c, dc, ok = jax.jvp(f, (theta,), (v,), has_aux=True)
     return c, ok, dc
@@ -117,7 +116,7 @@ def _case(case):
     )
     plant, model = (PERTURBED, ARM) if spec["perturbed"] else (ARM, None)
     noise = gdsmc.noise_for_std(NOISE_STD, 0.005, jax.random.key(2)) if spec["noise"] else None
-    args = (base, plant, model, noise, spec.get("solver"))
+    args = (base, plant, model, noise)
     # Not exactly the working gains, so no two λ (or K) entries coincide.
     theta = jnp.log(jnp.concatenate([jnp.full(6, 5.0), jnp.asarray(K_WORKING)]))
     theta = theta + 0.1 * jax.random.uniform(jax.random.key(3), (12,), minval=-1.0, maxval=1.0)
