@@ -244,7 +244,9 @@ def test_user_plant_robust_tunes(resampled):
     assert r.message == "completed 2 iterations", r.message
     assert np.all(np.isfinite(r.history["cost"]))
     for name in ("lam", "K"):
-        assert not np.array_equal(r.history[name][-1], r.history[name][0]), name
+        g = r.history[name]
+        assert np.all(np.isfinite(g)) and np.all(g > 0), name
+        assert not np.array_equal(g[-1], g[0]), name  # it moved
     calibrated = ROBUST_CONDITIONS.calibrated(CARTS, CTRL, REF, T1, **KW)
     for k in (0, 1):
         ctrl = eqx.tree_at(
