@@ -1,6 +1,21 @@
 """Tests run in float64 with strict dtype promotion, as diffrax's own suite does."""
 
-import jax
+import os
+from importlib.metadata import version
+
+# Compilation is most of the suite's time (XLA's CPU backend ~60% of it). With the legacy
+# CPU fusion emitters XLA compiles the closed loops ~30-40% faster, and they run about as
+# fast (benchmarks/README.md, "The test suite"). The tests compare against analytic
+# results, independent integrations and finite differences to tolerances, so which of
+# XLA's code generators runs them does not matter to what they check; the library, the
+# experiments and the benchmarks keep XLA's defaults. Set on the jaxlib it was measured
+# on (an older XLA may not know the flag, and would refuse to start).
+_FLAG = "--xla_cpu_use_fusion_emitters=false"
+if tuple(int(x) for x in version("jaxlib").split(".")[:2]) >= (0, 10):
+    if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FLAG}".strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")

@@ -523,14 +523,12 @@ def _scaled_cost(s, ctrl, plant, adjoint):
 
 
 @eqx.filter_jit
-def _forward_at(points, tangents, ctrl, plant):
-    """(cost, jvp) at each (point, tangent) pair, in one forward-mode program: the basis
-    tangents at s = 0 give the gradient, the ±h points the central differences."""
-
-    def jvp(s, v):
-        return jax.jvp(lambda x: _scaled_cost(x, ctrl, plant, diffrax.ForwardMode()), (s,), (v,))
-
-    return jax.vmap(jvp)(points, tangents)
+def _forward_at(s, v, ctrl, plant):
+    """(cost, jvp) at the point s along the tangent v: at s = 0 along the basis tangents
+    it gives the gradient, at the ±h points the central differences. One unbatched
+    program called point by point: vmapped over the points, JAX's batching of the solve's
+    loops made it trace and compile about twice as long, for runs of a few ms each."""
+    return jax.jvp(lambda x: _scaled_cost(x, ctrl, plant, diffrax.ForwardMode()), (s,), (v,))
 
 
 @eqx.filter_jit
@@ -547,7 +545,9 @@ def test_grad_and_forward_mode_match_central_differences(family):
     P = len(_parameters(ctrl))
     eye = np.eye(P)
     points = np.concatenate([np.zeros((P, P)), FD_STEP * eye, -FD_STEP * eye])
-    values, jvps = (np.asarray(a) for a in _forward_at(points, np.tile(eye, (3, 1)), ctrl, plant))
+    tangents = np.tile(eye, (3, 1))
+    pairs = [_forward_at(p, v, ctrl, plant) for p, v in zip(points, tangents, strict=True)]
+    values, jvps = (np.array([float(pair[i]) for pair in pairs]) for i in (0, 1))
     value, rev = _reverse(ctrl, plant)
     fd = (values[P : 2 * P] - values[2 * P :]) / (2 * FD_STEP)
     fwd, rev = jvps[:P], np.asarray(rev)

@@ -123,6 +123,32 @@ def test_a_failed_sample_really_diverges(result):
             np.testing.assert_allclose(result.metrics["rms_error"][i], m["rms_error"], rtol=1e-6)
 
 
+COMPILES = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, duration, **kw: (
+        COMPILES.append(event) if event == "/jax/core/compile/backend_compile_duration" else None
+    )
+)
+
+
+def test_a_sweep_of_other_gains_reuses_the_program(result):
+    """A second sweep of the same structure (other gains) compiles nothing, and it is the
+    sweep of its own gains, not a stale one: its samples equal their own simulate runs."""
+    other = gdsmc.SlidingModeController(lam=7.0, K=1.5 * CTRL.K, phi=0.3)
+    before = len(COMPILES)
+    res = gdsmc.sweep(
+        ARM, other, REF, T1, n=N, key=jax.random.key(SEED), uncertainty=REL, chunk=4, ts=TS
+    )
+    assert len(COMPILES) == before
+    assert not np.array_equal(res.metrics["cost"], result.metrics["cost"], equal_nan=True)
+    for i in np.flatnonzero(res.ok)[:2]:
+        kp, _ = jax.random.split(jax.random.fold_in(jax.random.key(SEED), int(i)))
+        plant = gdsmc.ContinuumArm(ARM.params.perturbed(kp, REL))
+        traj = gdsmc.simulate(plant, other, REF, T1, model=ARM, ts=TS)
+        m = gdsmc.metrics.summary(traj, REF)
+        np.testing.assert_allclose(res.metrics["rms_error"][i], m["rms_error"], rtol=1e-6)
+
+
 def test_summary_equals_numpy_on_ok_samples(result):
     s = result.summary()
     assert s["n_failed"] == result.n_failed and s["n_ok"] == int(result.ok.sum())
@@ -154,7 +180,8 @@ print(json.dumps({{"ok": r.ok.tolist(), **{{k: v.tolist() for k, v in r.metrics.
 
 
 def test_two_host_devices_give_the_same_samples(result):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+    env = dict(os.environ, XLA_FLAGS=flags.strip())
     code = CHILD.format(tests=str(pathlib.Path(__file__).parent))
     out = subprocess.run(
         [sys.executable, "-c", code],
