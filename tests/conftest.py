@@ -10,10 +10,20 @@ from importlib.metadata import version
 # XLA's code generators runs them does not matter to what they check; the library, the
 # experiments and the benchmarks keep XLA's defaults. Set on the jaxlib it was measured
 # on (an older XLA may not know the flag, and would refuse to start).
-_FLAG = "--xla_cpu_use_fusion_emitters=false"
-if tuple(int(x) for x in version("jaxlib").split(".")[:2]) >= (0, 10):
-    if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FLAG}".strip()
+_FAST, _DEFAULT = ("--xla_cpu_use_fusion_emitters=false", "--xla_cpu_use_fusion_emitters=true")
+_KNOWN = tuple(int(x) for x in version("jaxlib").split(".")[:2]) >= (0, 10)
+if _KNOWN and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST}".strip()
+
+
+def default_xla_env(**extra) -> dict:
+    """The environment for a child process that runs on XLA's default code generators,
+    as users run gdsmc, with `extra` variables set. The default is named, not left out,
+    so that a child importing this file keeps it."""
+    flags = os.environ.get("XLA_FLAGS", "").replace(_FAST, "")
+    flags = f"{flags} {_DEFAULT}" if _KNOWN else flags
+    return {**os.environ, "XLA_FLAGS": flags.strip(), **extra}
+
 
 import jax  # noqa: E402
 

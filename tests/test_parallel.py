@@ -7,6 +7,7 @@ import threading
 
 import jax
 import pytest
+from conftest import default_xla_env
 
 from gdsmc import parallel
 
@@ -33,8 +34,7 @@ print("finished", float(np.max(two.metrics["rms_error"])))
 def test_noise_free_chunks_side_by_side_finish():
     """Fails, rather than hangs, if two noise-free sweep chunks side by side deadlock."""
     # XLA's default code generators, as users run it (conftest.py sets another for speed)
-    flags = os.environ.get("XLA_FLAGS", "").replace("--xla_cpu_use_fusion_emitters=false", "")
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), XLA_FLAGS=flags.strip())
+    env = default_xla_env(PYTHONPATH=os.pathsep.join(sys.path))
     try:
         done = subprocess.run(
             [sys.executable, "-c", SIDE_BY_SIDE],
