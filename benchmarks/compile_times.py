@@ -231,11 +231,12 @@ def worker(what: str, cache: str, sweep_t1: float = SWEEP_T1) -> dict:
 # --- driver: cold then warm, per WHAT -------------------------------------------------------
 
 
-def run_worker(what: str, cache: str, sweep_t1: float = SWEEP_T1, timeout=1800) -> dict:
-    """One worker in a fresh process (it inherits the caller's CPU affinity)."""
+def run_worker(what: str, cache: str, sweep_t1: float = SWEEP_T1, timeout=1800, env=None) -> dict:
+    """One worker in a fresh process (it inherits the caller's CPU affinity, and its
+    environment unless `env` is given)."""
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", what, "--cache", cache]
     cmd += ["--sweep-t1", str(sweep_t1)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
     if proc.returncode != 0:
         raise RuntimeError(f"worker {what} failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
