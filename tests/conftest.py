@@ -4,7 +4,7 @@ import os
 from importlib.metadata import version
 
 # Compilation is most of the suite's time (XLA's CPU backend ~60% of it). With the legacy
-# CPU fusion emitters XLA compiles the closed loops ~30-40% faster, and they run about as
+# CPU fusion emitters XLA compiles the closed loops in 25-45% less time, and they run about as
 # fast (benchmarks/README.md, "The test suite"). The tests compare against analytic
 # results, independent integrations and finite differences to tolerances, so which of
 # XLA's code generators runs them does not matter to what they check; the library, the
