@@ -1,7 +1,8 @@
 """The N-module arm: how the step test's cost grows with N, and the 3-module arm before and
 after the general code, side by side in one process.
 
-    python benchmarks/n_modules.py [--modules 3 6 12 24] [--t1 10] [--reps 5] [--json PATH]
+    python benchmarks/n_modules.py [--modules 3 6 12 24] [--t1 10] [--reps 5]
+        [--gradient-mode forward [reverse]] [--json PATH]
 
 Records (`records.record`; ratio = baseline_s / gdsmc_s):
 
@@ -15,7 +16,9 @@ Records (`records.record`; ratio = baseline_s / gdsmc_s):
   the lengths and 1 on the angles, φ = 0.2) on the same-body step (every length +6 cm / N,
   every angle +0.6 rad / N: the default step's totals), the forward solve and the exact
   gradient in all 4N gains as `tune` computes it (forward mode, tangents in groups side by
-  side); baseline N = 3 of the same record, so ratio < 1 is how many times N = 3's cost.
+  side; with `--gradient-mode forward reverse` also `n_modules_gradient_reverse`, tune's
+  `gradient="reverse"`, each N's two gradients in the same run); baseline N = 3 of the
+  same record, so ratio < 1 is how many times N = 3's cost.
   The notes hold the steps, one right-hand side and its Jacobian (timed inside one
   compiled loop, no dispatch), the first call's extra time (compilation) and the cost
   ratios against N = 3.
@@ -117,9 +120,10 @@ def closed_form_record(t1, reps):
     )
 
 
-def scan_records(modules, t1, reps, gradient_modules=(), mode="forward"):
-    """`n_modules_forward` records for each N in `modules`, `n_modules_gradient` for each N
-    in `gradient_modules` (`mode`: "forward" as `tune` runs it, or "reverse")."""
+def scan_records(modules, t1, reps, gradient_modules=(), modes=("forward",)):
+    """`n_modules_forward` records for each N in `modules`, and for each N in
+    `gradient_modules` one gradient record per mode in `modes`: `n_modules_gradient`
+    ("forward", as `tune` runs it by default) and `n_modules_gradient_reverse` ("reverse")."""
     rows = {}
     for n in modules:
         arm, ref, ctrl = same_body(n)
@@ -134,14 +138,13 @@ def scan_records(modules, t1, reps, gradient_modules=(), mode="forward"):
             jac=s_jac,
             ok=bool(tr.ok),
         )
-        if n in gradient_modules:
+        for mode in modes if n in gradient_modules else ():
             grad = tune_gradient(arm, ref, ctrl, t1, mode=mode)
             g_first, s_grad, (_, _, g_ok) = timed(grad, max(1, reps // 2))
-            row.update(grad=s_grad, grad_compile=g_first - s_grad, grad_ok=bool(g_ok))
+            row[mode] = dict(s=s_grad, compile=g_first - s_grad, ok=bool(g_ok))
         rows[n] = row
         print(n, row, flush=True)
     base = rows[modules[0]]
-    g_base = next((rows[n] for n in modules if "grad" in rows[n]), None)
     out = []
     for n, r in rows.items():
         notes = (
@@ -152,17 +155,21 @@ def scan_records(modules, t1, reps, gradient_modules=(), mode="forward"):
             f"first call +{r['fwd_compile']:.1f} s"
         )
         out.append(record("n_modules_forward", r["fwd"], f"N={modules[0]}", base["fwd"], n, notes))
-        if "grad" in r:
+        for mode in modes:
+            if mode not in r:
+                continue
+            g_base = next(rows[m][mode] for m in modules if mode in rows[m])
+            g = r[mode]
             out.append(
                 record(
-                    "n_modules_gradient",
-                    r["grad"],
+                    "n_modules_gradient" + ("_reverse" if mode == "reverse" else ""),
+                    g["s"],
                     f"N={modules[0]}",
-                    g_base["grad"],
+                    g_base["s"],
                     n,
-                    f"{4 * n} gains, {mode} mode as tune runs it; {r['grad'] / r['fwd']:.1f} "
-                    f"forward solves; first call +{r['grad_compile']:.1f} s; "
-                    f"ok (finite, solves successful)={r['grad_ok']}",
+                    f"{4 * n} gains, {mode} mode as tune runs it; {g['s'] / r['fwd']:.1f} "
+                    f"forward solves; first call +{g['compile']:.1f} s; "
+                    f"ok (finite, solves successful)={g['ok']}",
                 )
             )
     return out
@@ -176,13 +183,19 @@ def main(argv=None):
     parser.add_argument(
         "--gradient-modules", type=int, nargs="*", default=None, help="default: --modules"
     )
-    parser.add_argument("--gradient-mode", choices=("forward", "reverse"), default="forward")
+    parser.add_argument(
+        "--gradient-mode",
+        choices=("forward", "reverse"),
+        nargs="+",
+        default=["forward"],
+        help="one or both: each N's gradient in every mode named, in the same run",
+    )
     parser.add_argument("--json", type=pathlib.Path, help="write the records here")
     args = parser.parse_args(argv)
     records = [closed_form_record(args.t1, args.reps)]
     print(records[-1], flush=True)
     grads = args.modules if args.gradient_modules is None else args.gradient_modules
-    records += scan_records(args.modules, args.t1, args.reps, grads, args.gradient_mode)
+    records += scan_records(args.modules, args.t1, args.reps, grads, tuple(args.gradient_mode))
     for r in records:
         print(
             f"{r['name']:<22} {r['baseline']:<14} n={r['n']:<3} {r['gdsmc_s']:9.4f} "
