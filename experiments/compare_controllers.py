@@ -54,6 +54,9 @@ class Config:
     resolves the noise's 5 ms samples)"""
     seed: int = 0
     """PRNG seed (noise, perturbed arms)"""
+    jobs: int = 0
+    """families run side by side on host threads (0: the cores, `gdsmc.parallel.default_workers`);
+    the numbers do not depend on it"""
     quick: bool = False
     """the same protocol, smaller: 2 s horizon, 4 tuning steps, 6 sweep samples"""
 
@@ -74,6 +77,7 @@ def resolve(cfg: Config) -> Config:
     check(0 <= cfg.uncertainty < 1, "uncertainty", cfg.uncertainty, "must be in [0, 1)")
     check(cfg.sweep >= 1, "sweep", cfg.sweep, "must be >= 1")
     finite_positive("save_dt", cfg.save_dt)
+    check(cfg.jobs >= 0, "jobs", cfg.jobs, "must be >= 0")
     return cfg
 
 
@@ -92,7 +96,11 @@ def families():
     - nonsingular-terminal + constant: β = 5, ρ = 1.5 (on S = 0, ė = -(β|e|)^(1/ρ):
       the paper's 0.2 s time constant at the step size), ε = 1 mm/s.
     - linear + super-twisting: k1 = 2K (at |S| = φ the proportional term equals the paper's
-      K tanh(1)·1.2), k2 = 10 K/s (v absorbs a constant model error within ~0.1 s).
+      K tanh(1)·1.2), k2 = 10 K/s (v absorbs a constant model error within ~0.1 s),
+      ε = 1e-2 (units of S): at ε = 0 the |S|^(1/2) term's second derivative is unbounded
+      at S = 0, where the run spends its time, and the solver takes 7.9x the paper SMC's
+      steps; at 1e-2 the same tracking to 1.3e-5 relative in 1.6x
+      (`benchmarks/super_twisting_steps.py`).
     - linear + adaptive: K̂(0) = K0 = K/2, rate = 5 K per unit |S| per s (K̂ reaches K
       after |S| ≈ 0.1 for 1 s), leak 0.1/s (bounded under noise).
     """
@@ -128,7 +136,7 @@ def families():
         "linear + super-twisting": (
             gdsmc.SlidingModeController(
                 surface=gdsmc.LinearSurface(lam),
-                reaching=gdsmc.SuperTwisting(2 * K, 10 * K, phi),
+                reaching=gdsmc.SuperTwisting(2 * K, 10 * K, phi, eps=1e-2),
             ),
             ("surface.lam", "reaching.k1", "reaching.k2"),
         ),
@@ -169,7 +177,22 @@ def evaluate(arm, ctrl, ref, t1, plant, disturbance, ts):
     return traj, row
 
 
-def run(cfg: Config) -> dict:
+@dataclasses.dataclass(frozen=True)
+class _Setup:
+    """What every family's runs share: the arm, the step, the noise, the perturbed arm,
+    the sweep's keys and the save grid."""
+
+    arm: object
+    ref: object
+    t1: float
+    std: object
+    noise: object
+    uncertain: object
+    sweep_keys: object
+    ts: object
+
+
+def setup(cfg: Config) -> _Setup:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -182,43 +205,77 @@ def run(cfg: Config) -> dict:
     )
     ref = gdsmc.default_step(arm, cfg.reference.amplitude)
     t1 = cfg.reference.t1
-    fams = families()
-    key = jax.random.key(cfg.seed)
-    k_noise, k_arm, k_sweep = jax.random.split(key, 3)
+    k_noise, k_arm, k_sweep = jax.random.split(jax.random.key(cfg.seed), 3)
     # One disturbance for every controller: 40% of the paper SMC's nominal u RMS.
-    paper_u = gdsmc.simulate(arm, fams["paper SMC"][0], ref, t1).u
+    paper_u = gdsmc.simulate(arm, families()["paper SMC"][0], ref, t1).u
     std = cfg.noise_level * jnp.sqrt(jnp.mean(paper_u**2, axis=0))
-    noise = gdsmc.noise_for_std(std, cfg.noise_sample_time, k_noise)
-    uncertain = arm.perturbed(k_arm, cfg.uncertainty)
-    sweep_keys = jax.random.split(k_sweep, cfg.sweep)
-    ts = np.linspace(0.0, t1, int(round(t1 / cfg.save_dt)) + 1)
+    return _Setup(
+        arm=arm,
+        ref=ref,
+        t1=t1,
+        std=std,
+        noise=gdsmc.noise_for_std(std, cfg.noise_sample_time, k_noise),
+        uncertain=arm.perturbed(k_arm, cfg.uncertainty),
+        sweep_keys=jax.random.split(k_sweep, cfg.sweep),
+        ts=np.linspace(0.0, t1, int(round(t1 / cfg.save_dt)) + 1),
+    )
 
-    out = {"ref": ref, "t1": t1, "tuned": {}, "history": {}, "results": {}, "trajs": {}}
-    out["sweep"], out["timings"] = {}, {}
-    for name in FAMILIES:
-        t = time.perf_counter()
-        start, paths = fams[name]
-        print(f"{name}: tuning {', '.join(paths)} ({cfg.steps} steps)...", flush=True)
-        result = gdsmc.tune(arm, start, ref, t1, tunable=paths, steps=cfg.steps, progress=False)
-        tuned, history = result.best, np.asarray(result.history["cost"])
-        out["tuned"][name], out["history"][name] = tuned, history
-        res, trajs = {}, {}
-        for cond, plant, dist in (
-            ("nominal", arm, None),
-            ("noise", arm, noise),
-            ("uncertain", uncertain, None),
-        ):
-            trajs[cond], res[cond] = evaluate(arm, tuned, ref, t1, plant, dist, ts)
-        rows = []
-        for k in sweep_keys:
-            k_p, k_n = jax.random.split(k)
-            sample_noise = gdsmc.noise_for_std(std, cfg.noise_sample_time, k_n)
-            plant = arm.perturbed(k_p, cfg.uncertainty)
-            rows.append(evaluate(arm, tuned, ref, t1, plant, sample_noise, ts)[1])
-        out["sweep"][name] = {m: np.array([r[m] for r in rows]) for m in (*METRICS, "ok")}
-        out["results"][name], out["trajs"][name] = res, trajs
-        out["timings"][name] = time.perf_counter() - t
-        print(f"  {out['timings'][name]:.1f} s; J/J0 {history.min() / history[0]:.3f}", flush=True)
+
+def run_family(cfg: Config, s: _Setup, name: str) -> dict:
+    """One family: tuned from its hand-picked gains, then evaluated in every condition and
+    over the sweep (its own programs: families are independent)."""
+    import jax
+    import numpy as np
+
+    import gdsmc
+
+    t = time.perf_counter()
+    start, paths = families()[name]
+    print(f"{name}: tuning {', '.join(paths)} ({cfg.steps} steps)...", flush=True)
+    result = gdsmc.tune(s.arm, start, s.ref, s.t1, tunable=paths, steps=cfg.steps, progress=False)
+    tuned, history = result.best, np.asarray(result.history["cost"])
+    res, trajs = {}, {}
+    for cond, plant, dist in (
+        ("nominal", s.arm, None),
+        ("noise", s.arm, s.noise),
+        ("uncertain", s.uncertain, None),
+    ):
+        trajs[cond], res[cond] = evaluate(s.arm, tuned, s.ref, s.t1, plant, dist, s.ts)
+    rows = []
+    for k in s.sweep_keys:
+        k_p, k_n = jax.random.split(k)
+        sample_noise = gdsmc.noise_for_std(s.std, cfg.noise_sample_time, k_n)
+        plant = s.arm.perturbed(k_p, cfg.uncertainty)
+        rows.append(evaluate(s.arm, tuned, s.ref, s.t1, plant, sample_noise, s.ts)[1])
+    elapsed = time.perf_counter() - t
+    print(f"{name}: done in {elapsed:.1f} s; J/J0 {history.min() / history[0]:.3f}", flush=True)
+    return dict(
+        tuned=tuned,
+        history=history,
+        results=res,
+        trajs=trajs,
+        sweep={m: np.array([r[m] for r in rows]) for m in (*METRICS, "ok")},
+        timings=elapsed,
+    )
+
+
+def run(cfg: Config) -> dict:
+    """Every family, `cfg.jobs` side by side (host threads: one family's programs compile
+    and run while another's do)."""
+    import gdsmc
+
+    s = setup(cfg)
+    jobs = cfg.jobs or gdsmc.parallel.default_workers()
+    done = dict(
+        zip(
+            FAMILIES,
+            gdsmc.parallel.thread_map(lambda name: run_family(cfg, s, name), FAMILIES, jobs),
+            strict=True,
+        )
+    )
+    out = {"ref": s.ref, "t1": s.t1, "jobs": jobs}
+    for part in ("tuned", "history", "results", "trajs", "sweep", "timings"):
+        out[part] = {name: done[name][part] for name in FAMILIES}
     return out
 
 

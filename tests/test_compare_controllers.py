@@ -22,6 +22,7 @@ import compare_controllers as cc  # noqa: E402
         (["--sweep", "0"], "sweep"),
         (["--save-dt", "0"], "save_dt"),
         (["--reference.t1", "-1"], "reference.t1"),
+        (["--jobs", "-1"], "jobs"),
     ],
 )
 def test_bad_config_is_refused_naming_the_field(argv, field):
