@@ -261,7 +261,8 @@ def run_family(cfg: Config, s: _Setup, name: str) -> dict:
 
 def run(cfg: Config) -> dict:
     """Every family, `cfg.jobs` side by side (host threads: one family's programs compile
-    and run while another's do)."""
+    and run while another's do; each family's `timings` entry is its own wall time, so
+    with jobs > 1 they overlap)."""
     import gdsmc
 
     s = setup(cfg)
