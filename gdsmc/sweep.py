@@ -21,7 +21,6 @@ cluster's auto-detection, e.g. SLURM).
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 from collections.abc import Callable
 
@@ -136,48 +135,13 @@ def _run_chunk(sampler: _Sampler, indices, mesh: Mesh):
     return jax.lax.with_sharding_constraint((values, ok), sharding)
 
 
-_PROGRAMS: collections.OrderedDict = collections.OrderedDict()
-_PROGRAMS_KEPT = 4
-
-
-def _signature(args):
-    """What `_run_chunk`'s program depends on: the pytree structure, every non-array
-    leaf (type and value) and every array's shape, dtype, weak type and sharding; None
-    where a leaf cannot be hashed (the program is then not kept)."""
-    leaves, treedef = jax.tree_util.tree_flatten(args)
-    sig = []
-    for x in leaves:
-        if eqx.is_array(x):
-            sig.append(
-                (x.shape, x.dtype, getattr(x, "weak_type", False), getattr(x, "sharding", None))
-            )
-        else:
-            sig.append((type(x), x))
-    key = (treedef, tuple(sig), jax.config.jax_enable_x64)
-    try:
-        hash(key)
-    except TypeError:
-        return None
-    return key
-
-
 def _compiled_chunk(sampler: _Sampler, indices, mesh: Mesh):
-    """`_run_chunk` compiled for this sampler's structure, once, in the calling thread
-    before the workers start (they would each compile it; through the jitted function a
-    sweep's first chunks were seen to run one at a time). The last few programs are kept:
-    a sweep of another controller with the same structure (other gains, another noise
-    seed, the same plant type) reuses its program instead of compiling it again, which an
-    AOT-compiled program would otherwise not do."""
-    key = _signature((sampler, indices, mesh))
-    if key is not None and key in _PROGRAMS:
-        _PROGRAMS.move_to_end(key)
-        return _PROGRAMS[key]
-    compiled = _run_chunk.lower(sampler, indices, mesh).compile()
-    if key is not None:
-        _PROGRAMS[key] = compiled
-        while len(_PROGRAMS) > _PROGRAMS_KEPT:
-            _PROGRAMS.popitem(last=False)
-    return compiled
+    """`_run_chunk` compiled for this sampler, once, in the calling thread before the
+    workers start (they would each compile it; through the jitted function a sweep's
+    first chunks were seen to run one at a time). A later sweep of the same structure
+    (other gains, another noise seed) reuses the program through JAX's own caches of
+    traces, lowerings and compilations (`tests/test_sweep.py`)."""
+    return _run_chunk.lower(sampler, indices, mesh).compile()
 
 
 def sweep(
