@@ -93,8 +93,7 @@ def _kind(mode: str) -> str:
 
 def records(measured: dict) -> list[dict]:
     base = measured["paper SMC"]
-    kinds = [k[: -len("_s")] for k in base if k.endswith("_s") and not k.endswith("all_s")]
-    kinds = [k for k in kinds if k != "first_call"]
+    kinds = list(base["first_call_s"])  # "forward", then one per gradient mode measured
     rows = []
     for name, m in measured.items():
         if name == "paper SMC":
