@@ -148,7 +148,7 @@ def _cache_files(cache):
     return sum(1 for p in pathlib.Path(cache).rglob("*") if p.is_file())
 
 
-def worker(what: str, cache: str, sweep_t1: float = SWEEP_T1) -> dict:
+def worker(what: str, cache: str, sweep_t1: float = SWEEP_T1, programs_kept: bool = False) -> dict:
     t_start = time.perf_counter()
     # as experiments/common.py::enable_compilation_cache: before equinox is imported
     os.environ.setdefault("EQX_ON_ERROR", "nan")
@@ -161,6 +161,8 @@ def worker(what: str, cache: str, sweep_t1: float = SWEEP_T1) -> dict:
 
     import gdsmc
 
+    if programs_kept:
+        gdsmc.programs.enable_program_cache(os.path.join(cache, "programs"))
     import_s = time.perf_counter() - t_start
     ev = _Events()
     jax.monitoring.register_event_duration_secs_listener(ev.duration)
@@ -231,11 +233,13 @@ def worker(what: str, cache: str, sweep_t1: float = SWEEP_T1) -> dict:
 # --- driver: cold then warm, per WHAT -------------------------------------------------------
 
 
-def run_worker(what: str, cache: str, sweep_t1: float = SWEEP_T1, timeout=1800, env=None) -> dict:
+def run_worker(
+    what: str, cache: str, sweep_t1: float = SWEEP_T1, timeout=1800, env=None, programs_kept=False
+) -> dict:
     """One worker in a fresh process (it inherits the caller's CPU affinity, and its
-    environment unless `env` is given)."""
+    environment unless `env` is given); `programs_kept`: with `gdsmc.programs` on too."""
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", what, "--cache", cache]
-    cmd += ["--sweep-t1", str(sweep_t1)]
+    cmd += ["--sweep-t1", str(sweep_t1)] + (["--programs"] if programs_kept else [])
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
     if proc.returncode != 0:
         raise RuntimeError(f"worker {what} failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
@@ -264,62 +268,70 @@ def _breakdown(w: dict) -> str:
 def compile_records(quick: bool = False) -> list[dict]:
     """The `compile` records: per WHAT (simulate, gradient, sweep) one fresh temporary cache
     directory, a cold worker then a warm one; baseline_s = cold first call, gdsmc_s = warm
-    first call (ratio = cold / warm), the breakdown in the notes; a last `compile` record
-    sums simulate + gradient against the targets (< 10 s cold, < 2 s warm).
+    first call (ratio = cold / warm), the breakdown in the notes; a last record sums
+    simulate + gradient against the targets (< 10 s cold, < 2 s warm). Twice, in turn per
+    WHAT: `compile` with JAX's persistent cache alone, `compile_kept` with gdsmc's program
+    cache on too (`gdsmc.programs`, as the shipped experiments run).
 
     `quick`: simulate and the gradient only (the targets' pair).
     """
     records, runs = [], {}
     for what in WHATS[:2] if quick else WHATS:
-        sweep_t1 = SWEEP_T1
-        with tempfile.TemporaryDirectory(prefix=f"gdsmc-compile-{what}-") as cache:
-            cold = run_worker(what, cache, sweep_t1)
-            warm = run_worker(what, cache, sweep_t1)
-        runs[what] = (cold, warm)
-        extra = ""
-        if what == "sweep":
-            extra = (
-                f"; sweep n=4, chunk=4, t1={sweep_t1:g} s, its first call includes the "
-                "noise-free simulate of relative_noise"
+        for kept in (False, True):
+            with tempfile.TemporaryDirectory(prefix=f"gdsmc-compile-{what}-") as cache:
+                cold = run_worker(what, cache, SWEEP_T1, programs_kept=kept)
+                warm = run_worker(what, cache, SWEEP_T1, programs_kept=kept)
+            runs[what, kept] = (cold, warm)
+    for kept in (False, True):
+        name = "compile_kept" if kept else "compile"
+        setting = "JAX's cache and gdsmc.programs" if kept else "JAX's persistent cache alone"
+        for what in WHATS[:2] if quick else WHATS:
+            cold, warm = runs[what, kept]
+            extra = ""
+            if what == "sweep":
+                extra = (
+                    f"; sweep n=4, chunk=4, t1={SWEEP_T1:g} s, its first call includes the "
+                    "noise-free simulate of relative_noise"
+                )
+            records.append(
+                record(
+                    name,
+                    warm["first_s"],
+                    "cold-cache",
+                    cold["first_s"],
+                    1,
+                    f"{what}: first call, warm cache (gdsmc_s) vs empty cache (baseline_s), "
+                    f"{setting}. cold: {_breakdown(cold)}; warm: {_breakdown(warm)}; "
+                    f"{cold['cache_files_after']} cache files; import {cold['import_s']:.1f} s "
+                    f"(not counted){extra}",
+                )
             )
-        records.append(
-            record(
-                "compile",
-                warm["first_s"],
-                "cold-cache",
-                cold["first_s"],
-                1,
-                f"{what}: first call, warm cache (gdsmc_s) vs empty cache (baseline_s). "
-                f"cold: {_breakdown(cold)}; warm: {_breakdown(warm)}; "
-                f"{cold['cache_files_after']} cache files; import {cold['import_s']:.1f} s "
-                f"(not counted){extra}",
-            )
-        )
-    sg = ("simulate", "gradient")
-    cold_sg, warm_sg = (sum(runs[w][i]["first_s"] for w in sg) for i in (0, 1))
-    cold_cpu, warm_cpu = (sum(runs[w][i]["first_cpu_s"] for w in sg) for i in (0, 1))
-    trace_cpu = sum(runs[w][1]["first"].get("trace_cpu", 0.0) for w in sg)
+        records.append(_targets_record(name, setting, [runs[w, kept] for w in WHATS[:2]]))
+    return records
+
+
+def _targets_record(name, setting, pairs) -> dict:
+    """simulate + gradient first calls, cold and warm, against the targets."""
+    cold_sg, warm_sg = (sum(p[i]["first_s"] for p in pairs) for i in (0, 1))
+    cold_cpu, warm_cpu = (sum(p[i]["first_cpu_s"] for p in pairs) for i in (0, 1))
+    trace_cpu = sum(p[1]["first"].get("trace_cpu", 0.0) for p in pairs)
 
     def verdict(s, target):
         return "met" if s < target else "NOT met"
 
-    records.append(
-        record(
-            "compile",
-            warm_sg,
-            "cold-cache",
-            cold_sg,
-            2,
-            f"simulate + gradient first calls (separate processes), wall [CPU]: cold "
-            f"{cold_sg:.1f} [{cold_cpu:.1f}] s (target < {TARGET_COLD_S:g} s: "
-            f"{verdict(cold_sg, TARGET_COLD_S)} [{verdict(cold_cpu, TARGET_COLD_S)}]), warm "
-            f"{warm_sg:.1f} [{warm_cpu:.1f}] s (target < {TARGET_WARM_S:g} s: "
-            f"{verdict(warm_sg, TARGET_WARM_S)} [{verdict(warm_cpu, TARGET_WARM_S)}]); of "
-            f"the warm CPU time {trace_cpu:.1f} s is JAX tracing, which the persistent "
-            "cache does not hold",
-        )
+    return record(
+        name,
+        warm_sg,
+        "cold-cache",
+        cold_sg,
+        2,
+        f"simulate + gradient first calls (separate processes), {setting}, wall [CPU]: cold "
+        f"{cold_sg:.1f} [{cold_cpu:.1f}] s (target < {TARGET_COLD_S:g} s: "
+        f"{verdict(cold_sg, TARGET_COLD_S)} [{verdict(cold_cpu, TARGET_COLD_S)}]), warm "
+        f"{warm_sg:.1f} [{warm_cpu:.1f}] s (target < {TARGET_WARM_S:g} s: "
+        f"{verdict(warm_sg, TARGET_WARM_S)} [{verdict(warm_cpu, TARGET_WARM_S)}]); of "
+        f"the warm CPU time {trace_cpu:.1f} s is JAX tracing",
     )
-    return records
 
 
 def main(argv=None):
@@ -328,12 +340,15 @@ def main(argv=None):
     parser.add_argument("--cache", help="the persistent cache directory (worker)")
     parser.add_argument("--sweep-t1", type=float, default=SWEEP_T1, help="sweep horizon [s]")
     parser.add_argument("--quick", action="store_true", help="simulate and gradient only")
+    parser.add_argument(
+        "--programs", action="store_true", help="worker: with gdsmc.programs' cache on too"
+    )
     parser.add_argument("--json", type=pathlib.Path, help="write the records here")
     args = parser.parse_args(argv)
     if args.worker:
         if not args.cache:
             parser.error("--worker needs --cache DIR")
-        print(json.dumps(worker(args.worker, args.cache, args.sweep_t1)), flush=True)
+        print(json.dumps(worker(args.worker, args.cache, args.sweep_t1, args.programs)), flush=True)
         return
     records = compile_records(quick=args.quick)
     print(f"\n{'record':<10} {'gdsmc s':>9} {'baseline s':>11} {'ratio':>7}  what")

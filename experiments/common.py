@@ -289,8 +289,9 @@ def _tuplify(x):
 
 
 def enable_compilation_cache():
-    """JAX's persistent compilation cache under the user's cache dir: reruns skip XLA's
-    compilation (not JAX's tracing, which the cache cannot hold).
+    """JAX's persistent compilation cache and gdsmc's program cache under the user's cache
+    dir: reruns skip XLA's compilation (JAX's cache) and JAX's tracing of the programs
+    `simulate` and the objective run (`gdsmc.programs`, exported StableHLO).
 
     JAX refuses to cache programs with host callbacks, which equinox's runtime errors use;
     the scripts therefore run equinox with EQX_ON_ERROR=nan (a failed internal check gives
@@ -303,6 +304,9 @@ def enable_compilation_cache():
     base = os.environ.get("XDG_CACHE_HOME", os.path.join(os.path.expanduser("~"), ".cache"))
     jax.config.update("jax_compilation_cache_dir", os.path.join(base, "gdsmc", "jax"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    from gdsmc import programs
+
+    programs.enable_program_cache(os.path.join(base, "gdsmc", "programs"))
 
 
 def resolve_out(output: OutputConfig, script: str) -> pathlib.Path:

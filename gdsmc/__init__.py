@@ -8,6 +8,7 @@ from . import checkpoint as checkpoint
 from . import metrics as metrics
 from . import parallel as parallel
 from . import plants as plants
+from . import programs as programs
 from . import reaching as reaching
 from . import surfaces as surfaces
 from .conditions import Conditions as Conditions

@@ -34,6 +34,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 from jaxtyping import PRNGKeyArray
 
+from . import programs
 from .conditions import Conditions, check_noise_or_disturbance
 from .cost import TrackingCost
 from .dynamics import Plant
@@ -171,11 +172,13 @@ class _Problem(eqx.Module):
         return jnp.mean(c), jnp.all(ok)
 
 
+@programs.kept("value", outputs=2)
 @eqx.filter_jit
 def _value(problem: _Problem, theta, key):
     return problem.loss(theta, key, diffrax.RecursiveCheckpointAdjoint())
 
 
+@programs.kept("reverse", outputs=3)
 @eqx.filter_jit
 def _reverse(problem: _Problem, theta, key):
     """(cost, gradient, ok) in reverse mode."""
@@ -183,6 +186,7 @@ def _reverse(problem: _Problem, theta, key):
     return c, ravel_pytree(g)[0], ok
 
 
+@programs.kept("tangents", outputs=3)
 @eqx.filter_jit
 def _tangents(problem: _Problem, theta, key, V):
     """(cost, ok, V @ gradient) in forward mode: one tangent per row of V, through one
@@ -196,6 +200,7 @@ def _tangents(problem: _Problem, theta, key, V):
     return jax.vmap(one, out_axes=(None, None, 0))(V)
 
 
+@programs.kept("costs", outputs=2)
 @eqx.filter_jit
 def _costs(problem: _Problem, theta, X, key):
     """(costs, oks) at the parameters in the rows of X (flattened like `theta`), vmapped

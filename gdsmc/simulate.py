@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray, PyTree
 
+from . import programs
 from .controllers import AbstractController
 from .disturbances import BandLimitedWhiteNoise, noise_for_std
 from .dynamics import Plant, forward_dynamics, solve_input
@@ -303,6 +304,15 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
     return Trajectory(sol.ts, q, qd, z, F, u, S, e, ok, admissible, sol.result, stats, x)
 
 
+def _trajectory_tree(x0):
+    """The tree structure of `_solve`'s output for a controller state like `x0`."""
+    z = np.zeros(())
+    stats = dict.fromkeys(("num_steps", "num_accepted_steps", "num_rejected_steps"), z)
+    return jax.tree.structure(
+        Trajectory(z, z, z, z, z, z, z, z, z, z, diffrax.RESULTS.successful, stats, x0)
+    )
+
+
 def default_solver(noisy: bool = False) -> diffrax.AbstractSolver:
     """The solver `simulate` uses when given none, as measured on the default step test
     (`benchmarks/`; 10 s, rtol 1e-6, atol 1e-8, the experiments' gains).
@@ -449,7 +459,8 @@ def simulate(
     y0 = _pack(q0, jnp.zeros_like(q0), jnp.zeros_like(q0), x0)
     loop = ClosedLoop(plant, controller, reference, model, disturbance, measurement)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
-    traj = _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
+    args = (loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
+    traj = programs.call(_solve, args, _trajectory_tree(x0), "simulate")
     if throw:
         traj = _raise_if_failed(traj, max_steps, divergence)
     return traj

@@ -57,6 +57,7 @@ SLOWEST_FIRST = (
     "test_conditions",
     "test_tune",
     "test_robustness_sweep",
+    "test_programs",
     "test_gradients",
     "test_rosenbrock",
     "test_reproduce_paper",
