@@ -41,11 +41,13 @@ filter_eval_shape and closure conversion). What cut it:
 - the Rosenbrock solver, with no Newton loop and its stages in a `lax.scan` (the right-hand
   side compiled once, not once per stage): simulate cold 7.6 -> 4.9 s, gradient 24 ->
   14.5 s against the same solver unrolled.
-What does not: `jax.export` of `_solve` (serialised StableHLO on disk; needs the
-`flatbuffers` package) skips tracing of a plain simulate (warm first call 0.49 s with
-Kvaerno3), but an exported function carries only serialised reverse-mode derivatives
-(`vjp_order`), so the forward-mode gradient, traced by the user's `jax.jacfwd`, would
-still be traced. XLA
+What cut the warm first call: `gdsmc.programs` (`--programs` in a worker, the
+`compile_kept` records), which keeps the traced programs of `simulate` and of the
+objective's gradient as `jax.export` artifacts; a later process deserialises them
+instead of tracing. (An earlier attempt exported `_solve` alone: the forward-mode
+gradient, a `jax.jacfwd` around it, was then still traced, as an exported function
+carries only reverse-mode derivatives. Exporting the whole gradient program avoids
+that.) XLA
 flags: `--xla_backend_optimization_level=0` saves 1.8 s of compile and doubles the run;
 `--xla_llvm_disable_expensive_passes` saves nothing. `jax_persistent_cache_enable_xla_
 caches` only names XLA:GPU autotuning caches.

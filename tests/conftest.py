@@ -1,27 +1,34 @@
 """Tests run in float64 with strict dtype promotion, as diffrax's own suite does."""
 
 import os
-from importlib.metadata import version
+import pathlib
+import sys
 
 # Compilation is most of the suite's time (XLA's CPU backend ~60% of it). With the legacy
 # CPU fusion emitters XLA compiles the closed loops in 25-45% less time, and they run about as
 # fast (benchmarks/README.md, "The test suite"). The tests compare against analytic
 # results, independent integrations and finite differences to tolerances, so which of
 # XLA's code generators runs them does not matter to what they check; the library, the
-# experiments and the benchmarks keep XLA's defaults. Set on the jaxlib it was measured
-# on (an older XLA may not know the flag, and would refuse to start).
-_FAST, _DEFAULT = ("--xla_cpu_use_fusion_emitters=false", "--xla_cpu_use_fusion_emitters=true")
-_KNOWN = tuple(int(x) for x in version("jaxlib").split(".")[:2]) >= (0, 10)
-if _KNOWN and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST}".strip()
+# full experiment runs and the benchmarks keep XLA's defaults. The rule is the
+# experiments' (`common.use_legacy_emitters`, which `--quick` runs use too).
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+from common import (  # noqa: E402
+    DEFAULT_EMITTERS,
+    LEGACY_EMITTERS,
+    legacy_emitters_known,
+    use_legacy_emitters,
+)
+
+_KNOWN = legacy_emitters_known()
+use_legacy_emitters()
 
 
 def default_xla_env(**extra) -> dict:
     """The environment for a child process that runs on XLA's default code generators,
     as users run gdsmc, with `extra` variables set. The default is named, not left out,
     so that a child importing this file keeps it."""
-    flags = os.environ.get("XLA_FLAGS", "").replace(_FAST, "")
-    flags = f"{flags} {_DEFAULT}" if _KNOWN else flags
+    flags = os.environ.get("XLA_FLAGS", "").replace(LEGACY_EMITTERS, "")
+    flags = f"{flags} {DEFAULT_EMITTERS}" if _KNOWN else flags
     return {**os.environ, "XLA_FLAGS": flags.strip(), **extra}
 
 
