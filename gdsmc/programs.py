@@ -16,13 +16,14 @@ that is on (the shipped experiments turn both on).
 
 The key holds: the function's name; the tree structure of the arguments with the module
 and class of every node and the repr of every static field and non-array leaf; the shape,
-dtype and weak type of every array; `jax_enable_x64` and `EQX_ON_ERROR`; the backend; the
-versions of jax, jaxlib, numpy, diffrax, equinox, lineax and optimistix; and a hash of
-gdsmc's own source files. A program is not kept (it runs as usual, through `jit`) when
-its arguments contain a class defined outside those packages (your own plant or law: its
-code is not in the key), a repr that does not pin its value (an object address, a
-truncated array), a traced value, or when the export fails (e.g. a host callback). Off by
-default: the library changes nothing until asked.
+dtype and weak type of every array; `jax_enable_x64`, the default matmul precision, the
+dtype promotion rule and `EQX_ON_ERROR`; the backend; the versions of jax, jaxlib, numpy,
+diffrax, equinox, lineax and optimistix; and a hash of gdsmc's own source files. A
+program is not kept (it runs as usual, through `jit`) when its arguments contain a class
+defined outside those packages (your own plant or law: its code is not in the key), a
+repr that does not pin its value (an object address, a truncated array), a traced value,
+or when the export fails (e.g. a host callback). Off by default: the library changes
+nothing until asked.
 """
 
 from __future__ import annotations
@@ -57,6 +58,8 @@ _KNOWN_PACKAGES = (
     "collections",
 )
 _VERSIONED = ("jax", "jaxlib", "numpy", "diffrax", "equinox", "lineax", "optimistix")
+# JAX settings that change what a trace produces.
+_CONFIG = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_promotion")
 _SUFFIX = ".jaxexport"
 
 _directory: pathlib.Path | None = None
@@ -113,9 +116,10 @@ def _environment_key() -> str:
     global _environment
     if _environment is None:
         _environment = f"{_versions()};gdsmc-src={_source_hash()}"
+    config = ";".join(f"{name}={getattr(jax.config, name, None)}" for name in _CONFIG)
     return (
-        f"{_environment};x64={jax.config.jax_enable_x64};"
-        f"EQX_ON_ERROR={os.environ.get('EQX_ON_ERROR', '')};backend={jax.default_backend()}"
+        f"{_environment};{config};EQX_ON_ERROR={os.environ.get('EQX_ON_ERROR', '')};"
+        f"backend={jax.default_backend()}"
     )
 
 
