@@ -22,8 +22,8 @@ diffrax, equinox, lineax and optimistix; and a hash of gdsmc's own source files.
 program is not kept (it runs as usual, through `jit`) when its arguments contain a class
 defined outside those packages (your own plant or law: its code is not in the key), a
 repr that does not pin its value (an object address, a truncated array), a traced value,
-or when the export fails (e.g. a host callback). Off by default: the library changes
-nothing until asked.
+an array sharded over several devices, or when the export fails (e.g. a host callback).
+Off by default: the library changes nothing until asked.
 """
 
 from __future__ import annotations
@@ -164,6 +164,8 @@ def program_key(name: str, args) -> str | None:
     leaves, treedef = jax.tree.flatten(args)
     if any(is_traced(leaf) for leaf in leaves):
         return None
+    if any(isinstance(leaf, jax.Array) and len(leaf.devices()) > 1 for leaf in leaves):
+        return None  # sharded over devices: an exported program is for one device
     try:
         text = "|".join(
             (name, _environment_key(), _describe_tree(treedef), *map(_leaf_key, leaves))
@@ -197,6 +199,8 @@ def _exported_call(fn, name, key, args, out_tree):
     if path.exists():
         try:
             exp = export.deserialize(bytearray(path.read_bytes()))
+            if len(exp.in_avals) != len(in_leaves) or len(exp.out_avals) != out_tree.num_leaves:
+                exp = None
         except Exception:  # a truncated or foreign file: trace again and replace it
             exp = None
     if exp is None:
