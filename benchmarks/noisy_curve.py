@@ -2,7 +2,7 @@
 5 ms samples: run.py's `forward_disturbed`), in one process, with numba's RK4 at 0.1 ms
 (the `numba-RK4-0.1ms` baseline) timed in the same run.
 
-    python benchmarks/noisy_curve.py [--reps 3] [--json out.json]
+    python benchmarks/noisy_curve.py [--reps 3] [--json out.json] [--match RKC "rtol 1e-06"]
 
 For each solver and tolerance: the median of `reps` solves after a compiling one, the
 steps, and the headline metrics' (rms_error, overshoot_pct, control_rms, cost) largest
@@ -34,6 +34,7 @@ def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--json")
+    p.add_argument("--match", nargs="+", help="only the solvers whose label contains one of these")
     args = p.parse_args(argv)
     import jax
 
@@ -87,6 +88,20 @@ def main(argv=None) -> list[dict]:
     configs += [
         (f"FixedStep({h:g})", gdsmc.FixedStep(h, hold=False), 1e-6) for h in (1e-4, 1.25e-4)
     ]
+    # RKC at steps dividing the 5 ms noise samples, stages for the loop's ~20,000/s
+    rkc = [
+        (2.5e-4, 5, 3.0),
+        (2.5e-4, 4, 1.0),
+        (2e-4, 4, 3.0),
+        (6.25e-4, 9, 8.0),
+        (1.25e-3, 10, 3.0),
+    ]
+    configs += [
+        (f"RKC({st}, {ep:g}) {h:g}", gdsmc.FixedStep(h, False, gdsmc.RKC(st, ep)), 1e-6)
+        for h, st, ep in rkc
+    ]
+    if args.match:
+        configs = [c for c in configs if any(m in c[0] for m in args.match)]
     recs = []
     for label, solver, rtol in configs:
         s, tr = _median(lambda solver=solver, rtol=rtol: solve(solver, rtol), args.reps)
@@ -104,7 +119,7 @@ def main(argv=None) -> list[dict]:
             )
         )
         print(
-            f"{label:22s} {s:8.3f} s  {numba_s / s:6.3f}x numba ({numba_s:.3f} s)  "
+            f"{label:26s} {s:8.3f} s  {numba_s / s:6.3f}x numba ({numba_s:.3f} s)  "
             f"{steps:7d} steps  max rel diff {diff:.1e}",
             flush=True,
         )

@@ -36,6 +36,7 @@ from .references import Sinusoid as Sinusoid
 from .references import SmoothStep as SmoothStep
 from .references import Step as Step
 from .references import default_step as default_step
+from .rkc import RKC as RKC
 from .rosenbrock import Rodas4 as Rodas4
 from .rosenbrock import Rodas5P as Rodas5P
 from .simulate import RK4 as RK4

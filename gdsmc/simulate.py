@@ -74,12 +74,28 @@ def _sampled(signal) -> bool:
     return signal is not None and hasattr(signal, "sample_time")
 
 
-class _FixedRK4(RK4):
-    """RK4 for `FixedStep`: sampled noise held at its value inside the step (read at the
-    step's midpoint, so a step that ends on a jump does not see the next sample in its
-    last stage: that would make RK4 first order), and optionally the control too."""
+class _Holding(diffrax.AbstractSolver):
+    """A `FixedStep` method's step with sampled noise held at its value inside the step
+    (read at the step's midpoint, so a step that ends on a jump does not see the next
+    sample in its last stage: that would make RK4 first order), and optionally the
+    control too (`hold`)."""
 
+    method: diffrax.AbstractSolver
     hold: bool = eqx.field(static=True, default=True)
+
+    @property
+    def term_structure(self):
+        return self.method.term_structure
+
+    @property
+    def interpolation_cls(self):  # pyright: ignore
+        return self.method.interpolation_cls
+
+    def order(self, terms):
+        return self.method.order(terms)
+
+    def init(self, terms, t0, t1, y0, args):
+        return self.method.init(terms, t0, t1, y0, args)
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         loop, mid = args, 0.5 * (t0 + t1)  # args is the ClosedLoop
@@ -88,7 +104,11 @@ class _FixedRK4(RK4):
         F, dx = (None, None)
         if self.hold:
             F, *_, dx = loop.law(t0, y0, n)
-        return super().step(terms, t0, t1, y0, _Held(F, dx, d, n), solver_state, made_jump)
+        held = _Held(F, dx, d, n)
+        return self.method.step(terms, t0, t1, y0, held, solver_state, made_jump)
+
+    def func(self, terms, t0, y0, args):
+        return self.method.func(terms, t0, y0, args)
 
 
 class FixedStep(eqx.Module):
@@ -119,14 +139,23 @@ class FixedStep(eqx.Module):
     Sampled noise (a disturbance or measurement with a `sample_time`, such as
     `BandLimitedWhiteNoise`) is held at its value inside each step, so `dt` must divide
     the sample time: then no step straddles a jump and RK4 keeps its 4th order.
+
+    `method`: the fixed-step method, default `RK4()`; `gdsmc.RKC(stages, damping)` is a
+    stabilised explicit method whose stable step grows like the square of its stages
+    (`gdsmc.rkc`): on the noisy step test, 0.2 ms with 4 stages gave the headline
+    metrics within 1.4e-4 of a tight solve with half the right-hand sides of RK4 at
+    0.1 ms (`benchmarks/noisy_curve.py`). Any explicit diffrax solver can be given.
     """
 
     dt: float = eqx.field(static=True)
     hold: bool = eqx.field(static=True, default=True)
+    method: diffrax.AbstractSolver = eqx.field(static=True, default=RK4())
 
     def __check_init__(self):
         if not self.dt > 0:
             raise ValueError(f"FixedStep.dt must be > 0, got {self.dt}")
+        if not isinstance(self.method, diffrax.AbstractSolver):
+            raise ValueError(f"FixedStep.method must be a diffrax solver, got {self.method!r}")
 
 
 class Trajectory(eqx.Module):
@@ -257,7 +286,7 @@ def _outputs(loop: ClosedLoop, ts, ys):
 @eqx.filter_jit
 def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint):
     if isinstance(solver, FixedStep):
-        ode_solver, dt0, args = _FixedRK4(hold=solver.hold), solver.dt, loop
+        ode_solver, dt0, args = _Holding(solver.method, solver.hold), solver.dt, loop
         controller = diffrax.ConstantStepSize()
         max_steps = int(np.ceil(t1 / solver.dt)) + 1
         if isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint) and adjoint.checkpoints is None:
