@@ -30,6 +30,7 @@ from .dynamics import Plant, forward_dynamics, solve_input
 from .linalg import matvec
 from .params import is_traced
 from .references import AbstractReference
+from .rkc import RKC
 from .rosenbrock import Rodas5P
 
 # The default grid: 1001 uniform samples on [0, t1] (10 ms on the 10 s step test), enough
@@ -74,41 +75,46 @@ def _sampled(signal) -> bool:
     return signal is not None and hasattr(signal, "sample_time")
 
 
-class _Holding(diffrax.AbstractSolver):
-    """A `FixedStep` method's step with sampled noise held at its value inside the step
-    (read at the step's midpoint, so a step that ends on a jump does not see the next
-    sample in its last stage: that would make RK4 first order), and optionally the
-    control too (`hold`)."""
+def _held(loop, t0, t1, y0, hold: bool) -> _Held:
+    """What a `FixedStep` step holds: sampled noise at its value inside the step (read at
+    the step's midpoint, so a step that ends on a jump does not see the next sample in
+    its last stage: that would make RK4 first order), and with `hold` the control and
+    the controller state's rate sampled at the step's start."""
+    mid = 0.5 * (t0 + t1)
+    d = loop.disturbance(mid) if _sampled(loop.disturbance) else None
+    n = loop.measurement(mid) if _sampled(loop.measurement) else None
+    F, dx = (None, None)
+    if hold:
+        F, *_, dx = loop.law(t0, y0, n)
+    return _Held(F, dx, d, n)
 
-    method: diffrax.AbstractSolver
+
+class _FixedRK4(RK4):
+    """RK4 for `FixedStep` (a subclass, not a wrapper: diffrax picks the stage scan of
+    its Runge-Kutta solvers by adjoint, which forward mode needs). args is the loop."""
+
     hold: bool = eqx.field(static=True, default=True)
 
-    @property
-    def term_structure(self):
-        return self.method.term_structure
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        held = _held(args, t0, t1, y0, self.hold)
+        return super().step(terms, t0, t1, y0, held, solver_state, made_jump)
 
-    @property
-    def interpolation_cls(self):  # pyright: ignore
-        return self.method.interpolation_cls
 
-    def order(self, terms):
-        return self.method.order(terms)
+class _FixedRKC(RKC):
+    """RKC for `FixedStep`, holding what `_FixedRK4` holds."""
 
-    def init(self, terms, t0, t1, y0, args):
-        return self.method.init(terms, t0, t1, y0, args)
+    hold: bool = eqx.field(static=True, default=True)
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        loop, mid = args, 0.5 * (t0 + t1)  # args is the ClosedLoop
-        d = loop.disturbance(mid) if _sampled(loop.disturbance) else None
-        n = loop.measurement(mid) if _sampled(loop.measurement) else None
-        F, dx = (None, None)
-        if self.hold:
-            F, *_, dx = loop.law(t0, y0, n)
-        held = _Held(F, dx, d, n)
-        return self.method.step(terms, t0, t1, y0, held, solver_state, made_jump)
+        held = _held(args, t0, t1, y0, self.hold)
+        return super().step(terms, t0, t1, y0, held, solver_state, made_jump)
 
-    def func(self, terms, t0, y0, args):
-        return self.method.func(terms, t0, y0, args)
+
+def _fixed_solver(fixed) -> diffrax.AbstractSolver:
+    """The diffrax solver that runs a `FixedStep`."""
+    if isinstance(fixed.method, RKC):
+        return _FixedRKC(fixed.method.stages, fixed.method.damping, hold=fixed.hold)
+    return _FixedRK4(hold=fixed.hold)
 
 
 class FixedStep(eqx.Module):
@@ -144,18 +150,18 @@ class FixedStep(eqx.Module):
     stabilised explicit method whose stable step grows like the square of its stages
     (`gdsmc.rkc`): on the noisy step test, 0.2 ms with 4 stages gave the headline
     metrics within 1.4e-4 of a tight solve with half the right-hand sides of RK4 at
-    0.1 ms (`benchmarks/noisy_curve.py`). Any explicit diffrax solver can be given.
+    0.1 ms (`benchmarks/noisy_curve.py`).
     """
 
     dt: float = eqx.field(static=True)
     hold: bool = eqx.field(static=True, default=True)
-    method: diffrax.AbstractSolver = eqx.field(static=True, default=RK4())
+    method: RK4 | RKC = eqx.field(static=True, default=RK4())
 
     def __check_init__(self):
         if not self.dt > 0:
             raise ValueError(f"FixedStep.dt must be > 0, got {self.dt}")
-        if not isinstance(self.method, diffrax.AbstractSolver):
-            raise ValueError(f"FixedStep.method must be a diffrax solver, got {self.method!r}")
+        if type(self.method) not in (RK4, RKC):
+            raise ValueError(f"FixedStep.method must be RK4() or RKC(...), got {self.method!r}")
 
 
 class Trajectory(eqx.Module):
@@ -286,7 +292,7 @@ def _outputs(loop: ClosedLoop, ts, ys):
 @eqx.filter_jit
 def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint):
     if isinstance(solver, FixedStep):
-        ode_solver, dt0, args = _Holding(solver.method, solver.hold), solver.dt, loop
+        ode_solver, dt0, args = _fixed_solver(solver), solver.dt, loop
         controller = diffrax.ConstantStepSize()
         max_steps = int(np.ceil(t1 / solver.dt)) + 1
         if isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint) and adjoint.checkpoints is None:
