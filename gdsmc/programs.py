@@ -243,7 +243,8 @@ def call(fn: Callable, args: tuple, out_tree, name: str | None = None):
 
     **Arguments:** `fn` a function of `args` (jit-able; arrays traced, the rest static),
     `args` a tuple, `out_tree` the tree structure of `fn`'s output (known without
-    tracing: a program whose output does not have it is not kept), `name` a file-name
+    tracing: a program whose output does not have it is not kept), or a function of no
+    arguments that returns it (called only when the cache is on), `name` a file-name
     prefix (default `fn.__name__`).
     """
     if _directory is None:
@@ -252,6 +253,8 @@ def call(fn: Callable, args: tuple, out_tree, name: str | None = None):
     key = program_key(name, args)
     if key is None:
         return fn(*args)
+    if callable(out_tree):
+        out_tree = out_tree()
     with _lock:
         key_lock = _key_locks.setdefault(key, threading.Lock())
     with key_lock:

@@ -89,9 +89,10 @@ def _held(loop, t0, t1, y0, hold: bool) -> _Held:
     return _Held(F, dx, d, n)
 
 
-class _FixedRK4(RK4):
-    """RK4 for `FixedStep` (a subclass, not a wrapper: diffrax picks the stage scan of
-    its Runge-Kutta solvers by adjoint, which forward mode needs). args is the loop."""
+class _Holds(eqx.Module):
+    """Mixed into a `FixedStep` method: each step runs with what `_held` holds (the
+    method stays a subclass, not a wrapper, because diffrax picks the stage scan of its
+    Runge-Kutta solvers by adjoint, which forward mode needs). args is the loop."""
 
     hold: bool = eqx.field(static=True, default=True)
 
@@ -100,14 +101,12 @@ class _FixedRK4(RK4):
         return super().step(terms, t0, t1, y0, held, solver_state, made_jump)
 
 
-class _FixedRKC(RKC):
-    """RKC for `FixedStep`, holding what `_FixedRK4` holds."""
+class _FixedRK4(_Holds, RK4):
+    """RK4 for `FixedStep`."""
 
-    hold: bool = eqx.field(static=True, default=True)
 
-    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        held = _held(args, t0, t1, y0, self.hold)
-        return super().step(terms, t0, t1, y0, held, solver_state, made_jump)
+class _FixedRKC(_Holds, RKC):
+    """RKC for `FixedStep`."""
 
 
 def _fixed_solver(fixed) -> diffrax.AbstractSolver:
@@ -495,7 +494,7 @@ def simulate(
     loop = ClosedLoop(plant, controller, reference, model, disturbance, measurement)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     args = (loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
-    traj = programs.call(_solve, args, _trajectory_tree(x0), "simulate")
+    traj = programs.call(_solve, args, lambda: _trajectory_tree(x0), "simulate")
     if throw:
         traj = _raise_if_failed(traj, max_steps, divergence)
     return traj
