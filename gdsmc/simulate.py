@@ -75,18 +75,23 @@ def _sampled(signal) -> bool:
     return signal is not None and hasattr(signal, "sample_time")
 
 
-def _held(loop, t0, t1, y0, hold: bool) -> _Held:
-    """What a `FixedStep` step holds: sampled noise at its value inside the step (read at
-    the step's midpoint, so a step that ends on a jump does not see the next sample in
-    its last stage: that would make RK4 first order), and with `hold` the control and
-    the controller state's rate sampled at the step's start."""
+def _held_noise(loop, t0, t1) -> _Held:
+    """The sampled noise a `FixedStep` step holds: its value inside the step, read at the
+    step's midpoint (so that a step ending on a jump does not see the next sample in its
+    last stage: that would make RK4 first order)."""
     mid = 0.5 * (t0 + t1)
     d = loop.disturbance(mid) if _sampled(loop.disturbance) else None
     n = loop.measurement(mid) if _sampled(loop.measurement) else None
-    F, dx = (None, None)
-    if hold:
-        F, *_, dx = loop.law(t0, y0, n)
-    return _Held(F, dx, d, n)
+    return _Held(None, None, d, n)
+
+
+def _held(loop, t0, y0, noise: _Held, hold: bool) -> _Held:
+    """What a `FixedStep` step holds: the sampled `noise`, and with `hold` the control and
+    the controller state's rate sampled at the step's start t0."""
+    if not hold:
+        return noise
+    F, *_, dx = loop.law(t0, y0, noise.n)
+    return _Held(F, dx, noise.d, noise.n)
 
 
 class _Holds(eqx.Module):
@@ -97,8 +102,32 @@ class _Holds(eqx.Module):
     hold: bool = eqx.field(static=True, default=True)
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        held = _held(args, t0, t1, y0, self.hold)
+        held = _held(args, t0, y0, _held_noise(args, t0, t1), self.hold)
         return super().step(terms, t0, t1, y0, held, solver_state, made_jump)
+
+
+class _Groups(_Holds):
+    """Mixed into a `FixedStep` method: one diffrax step is `substeps` steps of the
+    method, in a `fori_loop` (see `_substeps`). The group lies inside one sample of every
+    sampled noise, so the noise is read once for the group; the control (with `hold`)
+    is still sampled at each step's start. Saves fall on group ends only, where the
+    linear interpolation is the step's value."""
+
+    substeps: int = eqx.field(static=True, default=1)
+    interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        h = (t1 - t0) / self.substeps
+        noise = _held_noise(args, t0, t1)
+        method = super(_Holds, self)  # the method's own step, past `_Holds`
+
+        def one(j, y):
+            a = t0 + j * h
+            held = _held(args, a, y, noise, self.hold)
+            return method.step(terms, a, a + h, y, held, None, False)[0]
+
+        y1 = jax.lax.fori_loop(0, self.substeps, one, y0)
+        return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
 
 
 class _FixedRK4(_Holds, RK4):
@@ -109,9 +138,48 @@ class _FixedRKC(_Holds, RKC):
     """RKC for `FixedStep`."""
 
 
-def _fixed_solver(fixed) -> diffrax.AbstractSolver:
-    """The diffrax solver that runs a `FixedStep`."""
-    if isinstance(fixed.method, RKC):
+class _GroupedRK4(_Groups, RK4):
+    """RK4 for `FixedStep`, `substeps` steps per diffrax step."""
+
+
+class _GroupedRKC(_Groups, RKC):
+    """RKC for `FixedStep`, `substeps` steps per diffrax step."""
+
+
+# The most steps one diffrax step groups: the stop conditions (divergence, the plant's
+# admissible set) are checked at group ends, so a group stays short; past ~25 steps the
+# per-step overhead it saves is already small (benchmarks/README.md).
+MAX_SUBSTEPS = 50
+
+
+def _substeps(fixed, ts, t1, signals) -> int:
+    """How many `fixed.dt` steps one diffrax step takes: the most (up to `MAX_SUBSTEPS`)
+    whose group ends include every save time and t1 and whose groups each lie inside one
+    sample of every sampled signal; 1 when `ts` is traced or off the step grid.
+
+    diffrax's step loop costs a fixed-step solve more than its right-hand sides: the save
+    and event bookkeeping of every step, and a noise draw (a threefry loop) per step.
+    Grouped, the same steps compute the same states to rounding (1e-14)."""
+    if is_traced(ts) or is_traced(t1):
+        return 1
+    marks = [np.asarray(ts, dtype=float).ravel(), [float(t1)]]
+    marks += [[float(s.sample_time)] for s in signals if _sampled(s)]
+    k = np.concatenate(marks) / fixed.dt
+    r = np.round(k)
+    if np.any(np.abs(k - r) > 1e-9 * np.maximum(r, 1.0)):
+        return 1
+    g = int(np.gcd.reduce(r.astype(np.int64)))
+    return max((n for n in range(1, MAX_SUBSTEPS + 1) if g % n == 0), default=1)
+
+
+def _fixed_solver(fixed, substeps: int = 1) -> diffrax.AbstractSolver:
+    """The diffrax solver that runs a `FixedStep`, `substeps` of its steps per diffrax step."""
+    rkc = isinstance(fixed.method, RKC)
+    if substeps > 1:
+        cls = _GroupedRKC if rkc else _GroupedRK4
+        method = (fixed.method.stages, fixed.method.damping) if rkc else ()
+        return cls(*method, hold=fixed.hold, substeps=substeps)
+    if rkc:
         return _FixedRKC(fixed.method.stages, fixed.method.damping, hold=fixed.hold)
     return _FixedRK4(hold=fixed.hold)
 
@@ -144,6 +212,15 @@ class FixedStep(eqx.Module):
     Sampled noise (a disturbance or measurement with a `sample_time`, such as
     `BandLimitedWhiteNoise`) is held at its value inside each step, so `dt` must divide
     the sample time: then no step straddles a jump and RK4 keeps its 4th order.
+
+    Steps are grouped: when the save times `ts` and t1 fall on the step grid, one diffrax
+    step runs up to `MAX_SUBSTEPS` of them in a loop (the most whose group ends include
+    every save time and whose groups lie inside one noise sample). The states are those
+    of stepping one by one, to rounding (1e-14), at ~1.5x less cost (diffrax's per-step
+    save and event bookkeeping and the noise draw are paid once a group:
+    `benchmarks/README.md`); the stop conditions (divergence, the plant's admissible set)
+    are checked at group ends, and `stats` counts steps of `dt`. The default `ts`, every
+    step, leaves every step on its own.
 
     `method`: the fixed-step method, default `RK4()`; `gdsmc.RKC(stages, damping)` is a
     stabilised explicit method whose stable step grows like the square of its stages
@@ -289,11 +366,11 @@ def _outputs(loop: ClosedLoop, ts, ys):
 
 
 @eqx.filter_jit
-def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint):
+def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint, substeps):
     if isinstance(solver, FixedStep):
-        ode_solver, dt0, args = _fixed_solver(solver), solver.dt, loop
+        ode_solver, dt0, args = _fixed_solver(solver, substeps), solver.dt * substeps, loop
         controller = diffrax.ConstantStepSize()
-        max_steps = int(np.ceil(t1 / solver.dt)) + 1
+        max_steps = int(np.ceil(t1 / dt0)) + 1
         if isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint) and adjoint.checkpoints is None:
             # diffrax 0.7's default binomial checkpointing gives wrong reverse-mode gradients
             # when the save times fall on the ends of constant-size steps (seen against
@@ -334,7 +411,11 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
     )
     ok = (sol.result == diffrax.RESULTS.successful) & finite
     admissible = ~sol.event_mask[1] if len(stop) > 1 else jnp.array(True)
-    stats = {k: sol.stats[k] for k in ("num_steps", "num_accepted_steps", "num_rejected_steps")}
+    # in steps of the solver (a `FixedStep` group of `substeps` steps is one diffrax step)
+    stats = {
+        k: sol.stats[k] * substeps
+        for k in ("num_steps", "num_accepted_steps", "num_rejected_steps")
+    }
     return Trajectory(sol.ts, q, qd, z, F, u, S, e, ok, admissible, sol.result, stats, x)
 
 
@@ -493,7 +574,10 @@ def simulate(
     y0 = _pack(q0, jnp.zeros_like(q0), jnp.zeros_like(q0), x0)
     loop = ClosedLoop(plant, controller, reference, model, disturbance, measurement)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
-    args = (loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint)
+    substeps = 1
+    if isinstance(solver, FixedStep):
+        substeps = _substeps(solver, ts, t1, (disturbance, measurement))
+    args = (loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint, substeps)
     traj = programs.call(_solve, args, lambda: _trajectory_tree(x0), "simulate")
     if throw:
         traj = _raise_if_failed(traj, max_steps, divergence)

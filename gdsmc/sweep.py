@@ -183,9 +183,9 @@ def sweep(
       `model` is given.
     - `chunk`: samples per compiled batch (default 128, or fewer so that every worker
       gets one; rounded up to a multiple of the device count): memory is O(chunk), not
-      O(n). The chunk's compiled program is kept (the last four): a later sweep of the
-      same structure (another controller of the same laws and shapes, another key or
-      noise level of the same kind, the same chunk) reuses it rather than compiling it
+      O(n). A later sweep of the same structure (another controller of the same laws
+      and shapes, another key or noise level of the same kind, the same chunk) reuses
+      the compiled chunk program through JAX's own caches rather than compiling it
       again.
     - `metrics`: the `gdsmc.metrics.summary` keys kept (default rms_error, overshoot_pct,
       settling_time, control_rms, chattering, iae, control_peak); `cost` is always kept.

@@ -494,6 +494,70 @@ def test_fixed_step_must_divide_the_noise_sample_time(noise):
         gdsmc.simulate(ARM, smc(), REF, T1_NOISE, disturbance=noise, solver=gdsmc.FixedStep(3e-3))
 
 
+def test_fixed_step_groups_steps_between_saves_inside_noise_samples(noise):
+    """One diffrax step takes a group of FixedStep's steps when the save times and t1 are
+    group ends and each group lies inside one noise sample (5 ms saves, 10 ms samples,
+    0.5 ms steps: 10 a group; at most `MAX_SUBSTEPS`); saves off the step grid, or at
+    every step, leave one step each. Grouped, the run is the every-step run on the same
+    steps: the same states at the saved times (to rounding) and the same step count, with
+    the control held (RK4) and evaluated per stage (RKC)."""
+    from gdsmc.simulate import MAX_SUBSTEPS, _substeps
+
+    dt, signals = 5e-4, (noise, None)
+    assert _substeps(gdsmc.FixedStep(dt), TS_NOISE, T1_NOISE, signals) == 10
+    assert _substeps(gdsmc.FixedStep(dt), np.array([0.0, 0.0013]), T1_NOISE, signals) == 1
+    assert _substeps(gdsmc.FixedStep(dt), np.arange(201) * dt, T1_NOISE, signals) == 1
+    assert _substeps(gdsmc.FixedStep(1e-3), np.array([0.0, 1.0]), 1.0, ()) == MAX_SUBSTEPS
+    every = np.linspace(0.0, T1_NOISE, int(round(T1_NOISE / dt)) + 1)
+    for fixed in (gdsmc.FixedStep(dt), gdsmc.FixedStep(dt, False, gdsmc.RKC(3, 3.0))):
+        kw = dict(disturbance=noise, solver=fixed)
+        grouped = gdsmc.simulate(ARM, smc(), REF, T1_NOISE, ts=TS_NOISE, **kw)
+        single = gdsmc.simulate(ARM, smc(), REF, T1_NOISE, ts=every, **kw)
+        on_saves = np.searchsorted(every, TS_NOISE - dt / 2)
+        assert bool(grouped.ok)
+        assert int(grouped.stats["num_steps"]) == int(single.stats["num_steps"]) == 200
+        for name in ("q", "qd", "z"):
+            want = _np(getattr(single, name))[on_saves]
+            np.testing.assert_allclose(_np(getattr(grouped, name)), want, rtol=0, atol=1e-12)
+
+
+def test_fixed_step_groups_differentiate_like_single_steps(noise):
+    """The gradient through grouped steps (forward and reverse mode) is the every-step
+    run's gradient of the same cost, and central finite differences agree with it."""
+    cost = gdsmc.TrackingCost()
+    dt = 5e-4
+    every = np.linspace(0.0, T1_NOISE, int(round(T1_NOISE / dt)) + 1)
+    on_saves = np.searchsorted(every, TS_NOISE - dt / 2)
+
+    def J(scale, ts, adjoint):
+        traj = gdsmc.simulate(
+            ARM,
+            smc(K=K * scale),
+            REF,
+            T1_NOISE,
+            ts=ts,
+            disturbance=noise,
+            solver=gdsmc.FixedStep(dt),
+            adjoint=adjoint,
+        )
+        if ts is every:  # the cost on the same saved grid
+            traj = jax.tree.map(
+                lambda a: a[on_saves] if jnp.ndim(a) and a.shape[0] == every.size else a, traj
+            )
+        return cost(traj, REF)
+
+    fwd = jax.jacfwd(lambda s: J(s, TS_NOISE, diffrax.ForwardMode()))(1.0)
+    rev = jax.grad(lambda s: J(s, TS_NOISE, None))(1.0)
+    single = jax.jacfwd(lambda s: J(s, every, diffrax.ForwardMode()))(1.0)
+    h = 1e-5
+    fd = (J(1.0 + h, TS_NOISE, None) - J(1.0 - h, TS_NOISE, None)) / (2 * h)
+    print(f"\ngrouped dJ/dK: forward {fwd:.10g}, reverse {rev:.10g}, ", end="")
+    print(f"every step {single:.10g}, FD {fd:.10g}")
+    np.testing.assert_allclose(fwd, single, rtol=1e-9)
+    np.testing.assert_allclose(rev, fwd, rtol=1e-9)
+    np.testing.assert_allclose(fd, fwd, rtol=1e-5)
+
+
 # --- 5. band-limited white noise ----------------------------------------------------------------
 
 
