@@ -160,7 +160,7 @@ def _substeps(fixed, ts, t1, signals) -> int:
     diffrax's step loop costs a fixed-step solve more than its right-hand sides: the save
     and event bookkeeping of every step, and a noise draw (a threefry loop) per step.
     Grouped, the same steps compute the same states to rounding (1e-14)."""
-    if is_traced(ts) or is_traced(t1):
+    if not fixed.group or is_traced(ts) or is_traced(t1):
         return 1
     marks = [np.asarray(ts, dtype=float).ravel(), [float(t1)]]
     marks += [[float(s.sample_time)] for s in signals if _sampled(s)]
@@ -220,7 +220,7 @@ class FixedStep(eqx.Module):
     save and event bookkeeping and the noise draw are paid once a group:
     `benchmarks/README.md`); the stop conditions (divergence, the plant's admissible set)
     are checked at group ends, and `stats` counts steps of `dt`. The default `ts`, every
-    step, leaves every step on its own.
+    step, leaves every step on its own, and so does `group=False`.
 
     `method`: the fixed-step method, default `RK4()`; `gdsmc.RKC(stages, damping)` is a
     stabilised explicit method whose stable step grows like the square of its stages
@@ -232,10 +232,13 @@ class FixedStep(eqx.Module):
     dt: float = eqx.field(static=True)
     hold: bool = eqx.field(static=True, default=True)
     method: RK4 | RKC = eqx.field(static=True, default=RK4())
+    group: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
         if not self.dt > 0:
             raise ValueError(f"FixedStep.dt must be > 0, got {self.dt}")
+        if not isinstance(self.group, bool):
+            raise ValueError(f"FixedStep.group must be True or False, got {self.group!r}")
         if type(self.method) not in (RK4, RKC):
             raise ValueError(f"FixedStep.method must be RK4() or RKC(...), got {self.method!r}")
 

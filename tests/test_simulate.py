@@ -508,6 +508,9 @@ def test_fixed_step_groups_steps_between_saves_inside_noise_samples(noise):
     assert _substeps(gdsmc.FixedStep(dt), np.array([0.0, 0.0013]), T1_NOISE, signals) == 1
     assert _substeps(gdsmc.FixedStep(dt), np.arange(201) * dt, T1_NOISE, signals) == 1
     assert _substeps(gdsmc.FixedStep(1e-3), np.array([0.0, 1.0]), 1.0, ()) == MAX_SUBSTEPS
+    assert _substeps(gdsmc.FixedStep(dt, group=False), TS_NOISE, T1_NOISE, signals) == 1
+    with pytest.raises(ValueError, match=r"FixedStep.group must be True or False, got 1"):
+        gdsmc.FixedStep(dt, group=1)
     every = np.linspace(0.0, T1_NOISE, int(round(T1_NOISE / dt)) + 1)
     for fixed in (gdsmc.FixedStep(dt), gdsmc.FixedStep(dt, False, gdsmc.RKC(3, 3.0))):
         kw = dict(disturbance=noise, solver=fixed)
