@@ -152,6 +152,14 @@ class _GroupedRKC(_Groups, RKC):
 MAX_SUBSTEPS = 50
 
 
+def _step_counts(times, dt) -> np.ndarray | None:
+    """`times` as whole numbers of steps `dt`, or None if one is off that grid (beyond
+    1e-9 relative rounding)."""
+    k = np.asarray(times, dtype=float) / dt
+    r = np.round(k)
+    return None if np.any(np.abs(k - r) > 1e-9 * np.abs(k)) else r.astype(np.int64)
+
+
 def _substeps(fixed, ts, t1, signals) -> int:
     """How many `fixed.dt` steps one diffrax step takes: the most (up to `MAX_SUBSTEPS`)
     whose group ends include every save time and t1 and whose groups each lie inside one
@@ -160,28 +168,25 @@ def _substeps(fixed, ts, t1, signals) -> int:
     diffrax's step loop costs a fixed-step solve more than its right-hand sides: the save
     and event bookkeeping of every step, and a noise draw (a threefry loop) per step.
     Grouped, the same steps compute the same states to rounding (1e-14)."""
-    if not fixed.group or is_traced(ts) or is_traced(t1):
+    if not fixed.group or is_traced(ts):
         return 1
     marks = [np.asarray(ts, dtype=float).ravel(), [float(t1)]]
     marks += [[float(s.sample_time)] for s in signals if _sampled(s)]
-    k = np.concatenate(marks) / fixed.dt
-    r = np.round(k)
-    if np.any(np.abs(k - r) > 1e-9 * np.maximum(r, 1.0)):
+    steps = _step_counts(np.concatenate(marks), fixed.dt)
+    if steps is None:
         return 1
-    g = int(np.gcd.reduce(r.astype(np.int64)))
+    g = int(np.gcd.reduce(steps))
     return max((n for n in range(1, MAX_SUBSTEPS + 1) if g % n == 0), default=1)
 
 
 def _fixed_solver(fixed, substeps: int = 1) -> diffrax.AbstractSolver:
     """The diffrax solver that runs a `FixedStep`, `substeps` of its steps per diffrax step."""
     rkc = isinstance(fixed.method, RKC)
+    method = (fixed.method.stages, fixed.method.damping) if rkc else ()
     if substeps > 1:
         cls = _GroupedRKC if rkc else _GroupedRK4
-        method = (fixed.method.stages, fixed.method.damping) if rkc else ()
         return cls(*method, hold=fixed.hold, substeps=substeps)
-    if rkc:
-        return _FixedRKC(fixed.method.stages, fixed.method.damping, hold=fixed.hold)
-    return _FixedRK4(hold=fixed.hold)
+    return (_FixedRKC if rkc else _FixedRK4)(*method, hold=fixed.hold)
 
 
 class FixedStep(eqx.Module):
@@ -558,13 +563,11 @@ def simulate(
             raise ValueError("simulate: ts must be non-decreasing")
     if isinstance(solver, FixedStep):
         for name, signal in (("disturbance", disturbance), ("measurement", measurement)):
-            if _sampled(signal):
-                ratio = signal.sample_time / solver.dt
-                if abs(ratio - round(ratio)) > 1e-9 * ratio:
-                    raise ValueError(
-                        f"simulate: FixedStep.dt={solver.dt} must divide the {name}'s "
-                        f"sample_time={signal.sample_time} (a step must not straddle a jump)"
-                    )
+            if _sampled(signal) and _step_counts(signal.sample_time, solver.dt) is None:
+                raise ValueError(
+                    f"simulate: FixedStep.dt={solver.dt} must divide the {name}'s "
+                    f"sample_time={signal.sample_time} (a step must not straddle a jump)"
+                )
     q0 = reference.q0 if q0 is None else jnp.asarray(q0)
     if not is_traced(q0) and not np.all(np.isfinite(np.asarray(q0))):
         raise ValueError(f"simulate: q0 must be finite, got {np.asarray(q0).tolist()}")

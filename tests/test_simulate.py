@@ -494,7 +494,7 @@ def test_fixed_step_must_divide_the_noise_sample_time(noise):
         gdsmc.simulate(ARM, smc(), REF, T1_NOISE, disturbance=noise, solver=gdsmc.FixedStep(3e-3))
 
 
-def test_fixed_step_groups_steps_between_saves_inside_noise_samples(noise):
+def test_fixed_step_groups_steps_between_saves_inside_noise_samples(noise, monkeypatch):
     """One diffrax step takes a group of FixedStep's steps when the save times and t1 are
     group ends and each group lies inside one noise sample (5 ms saves, 10 ms samples,
     0.5 ms steps: 10 a group; at most `MAX_SUBSTEPS`); saves off the step grid, or at
@@ -502,6 +502,17 @@ def test_fixed_step_groups_steps_between_saves_inside_noise_samples(noise):
     steps: the same states at the saved times (to rounding) and the same step count, with
     the control held (RK4) and evaluated per stage (RKC)."""
     from gdsmc.simulate import MAX_SUBSTEPS, _substeps
+
+    sim = sys.modules["gdsmc.simulate"]  # the module (the package's `simulate` is the function)
+
+    built = []  # the group size of each FixedStep solver `simulate`'s solve builds
+
+    def spy(fixed, substeps=1):
+        built.append(substeps)
+        return fixed_solver(fixed, substeps)
+
+    fixed_solver = sim._fixed_solver
+    monkeypatch.setattr(sim, "_fixed_solver", spy)
 
     dt, signals = 5e-4, (noise, None)
     assert _substeps(gdsmc.FixedStep(dt), TS_NOISE, T1_NOISE, signals) == 10
@@ -514,8 +525,12 @@ def test_fixed_step_groups_steps_between_saves_inside_noise_samples(noise):
     every = np.linspace(0.0, T1_NOISE, int(round(T1_NOISE / dt)) + 1)
     for fixed in (gdsmc.FixedStep(dt), gdsmc.FixedStep(dt, False, gdsmc.RKC(3, 3.0))):
         kw = dict(disturbance=noise, solver=fixed)
+        built.clear()
         grouped = gdsmc.simulate(ARM, smc(), REF, T1_NOISE, ts=TS_NOISE, **kw)
+        assert built == [10]  # the solve was built with groups of 10 steps
+        built.clear()
         single = gdsmc.simulate(ARM, smc(), REF, T1_NOISE, ts=every, **kw)
+        assert built == [1]  # traced here for the first time: saves at every step
         on_saves = np.searchsorted(every, TS_NOISE - dt / 2)
         assert bool(grouped.ok)
         assert int(grouped.stats["num_steps"]) == int(single.stats["num_steps"]) == 200
