@@ -288,36 +288,6 @@ def _tuplify(x):
     return tuple(_tuplify(v) for v in x) if isinstance(x, list) else x
 
 
-# XLA's legacy CPU fusion emitters compile gdsmc's closed loops in 25-45% less time and run
-# them about as fast (benchmarks/README.md, "The test suite"; compare_controllers --quick
-# cold: 191 -> 138 s); their results differ from XLA's default build at rounding. `--quick`
-# runs (smoke runs: no document quotes their numbers) and the test suite use them; full
-# runs keep XLA's defaults, which every reported number comes from.
-LEGACY_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
-DEFAULT_EMITTERS = "--xla_cpu_use_fusion_emitters=true"
-
-
-def legacy_emitters_known() -> bool:
-    """Whether this jaxlib's XLA knows the flag (measured on 0.10; an XLA that does not
-    know a flag refuses to start)."""
-    from importlib.metadata import version
-
-    return tuple(int(x) for x in version("jaxlib").split(".")[:2]) >= (0, 10)
-
-
-def use_legacy_emitters(environ=os.environ) -> bool:
-    """Add `LEGACY_EMITTERS` to XLA_FLAGS in `environ`, unless XLA_FLAGS already chooses
-    the emitters or this jaxlib does not know the flag. Must precede JAX's backend
-    start-up. Returns whether XLA will use the legacy emitters."""
-    flags = environ.get("XLA_FLAGS", "")
-    if "xla_cpu_use_fusion_emitters" in flags:
-        return LEGACY_EMITTERS in flags
-    if not legacy_emitters_known():
-        return False
-    environ["XLA_FLAGS"] = f"{flags} {LEGACY_EMITTERS}".strip()
-    return True
-
-
 def enable_compilation_cache():
     """JAX's persistent compilation cache and gdsmc's program cache under the user's cache
     dir: reruns skip XLA's compilation (JAX's cache) and JAX's tracing of the programs
@@ -469,8 +439,6 @@ def experiment(
     out_dir = resolve_out(cfg.output, script)
     if before_jax is not None:
         before_jax(cfg)
-    if getattr(cfg, "quick", False):
-        use_legacy_emitters()
     import jax
 
     jax.config.update("jax_enable_x64", True)

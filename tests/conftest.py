@@ -4,42 +4,22 @@ import os
 import pathlib
 import sys
 
-# Compilation is most of the suite's time (XLA's CPU backend ~60% of it). With the legacy
-# CPU fusion emitters XLA compiles the closed loops in 25-45% less time, and they run about as
-# fast (benchmarks/README.md, "The test suite"). The tests compare against analytic
-# results, independent integrations and finite differences to tolerances, so which of
-# XLA's code generators runs them does not matter to what they check; the library, the
-# full experiment runs and the benchmarks keep XLA's defaults. The rule is the
-# experiments' (`common.use_legacy_emitters`, which `--quick` runs use too).
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
-from common import (  # noqa: E402
-    DEFAULT_EMITTERS,
-    LEGACY_EMITTERS,
-    legacy_emitters_known,
-    use_legacy_emitters,
-)
+import jax
+import pytest
 
-_KNOWN = legacy_emitters_known()
-use_legacy_emitters()
+# The experiment scripts, importable by the tests of the experiments. The suite compiles
+# with XLA's defaults, as users' code is: no compiler flags here.
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
 
 
 def default_xla_env(**extra) -> dict:
-    """The environment for a child process that runs on XLA's default code generators,
-    as users run gdsmc, with `extra` variables set. The default is named, not left out,
-    so that a child importing this file keeps it."""
-    flags = os.environ.get("XLA_FLAGS", "").replace(LEGACY_EMITTERS, "")
-    flags = f"{flags} {DEFAULT_EMITTERS}" if _KNOWN else flags
-    return {**os.environ, "XLA_FLAGS": flags.strip(), **extra}
+    """The environment for a child process: this process's, with `extra` variables set."""
+    return {**os.environ, **extra}
 
-
-import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_numpy_rank_promotion", "raise")
-
-
-import pytest  # noqa: E402
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -8,11 +8,6 @@ module keeps two configurations that between them cover every factor, on one gri
 """
 
 import functools
-import json
-import os
-import pathlib
-import subprocess
-import sys
 
 import diffrax
 import equinox as eqx
@@ -20,7 +15,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import default_xla_env
 
 import gdsmc
 
@@ -149,47 +143,12 @@ def _case(case):
     return out
 
 
-# The derivatives are computed in a child process on XLA's default CPU code generators, as
-# users run them (tests/conftest.py compiles the rest of the suite with the legacy ones,
-# for speed). Reverse mode through an adaptive solve recomputes the forward steps from
-# diffrax's checkpoints, and is the derivative of the computed cost only where that
-# recomputation rounds as the forward pass did: compiled with the legacy emitters, the
-# noisy case's recomputation took other steps and jax.grad came out 1.1e-3 off (with a
-# checkpoint at every step, 2e-11 from forward mode).
-CHILD = """
-import json, sys
-import jax
-jax.config.update("jax_enable_x64", True)
-jax.config.update("jax_numpy_dtype_promotion", "strict")
-jax.config.update("jax_numpy_rank_promotion", "raise")
-sys.path.insert(0, {tests!r})
-import test_gradients as t
-out = {{}}
-for case in t.GRAD_CASES:
-    d = t._case(case)
-    out[case] = {{**d, "grad": d["grad"].tolist()}} if "grad" in d else d
-print("DERIVATIVES", json.dumps(out))
-"""
-
-
+# Reverse mode through an adaptive solve recomputes the forward steps from diffrax's
+# checkpoints, and is the derivative of the computed cost only where that recomputation
+# rounds as the forward pass did; the noisy case checks it on the build users get.
 @functools.cache
 def _cases():
-    code = CHILD.format(tests=str(pathlib.Path(__file__).parent))
-    done = subprocess.run(
-        [sys.executable, "-c", code],
-        env=default_xla_env(PYTHONPATH=os.pathsep.join(sys.path)),
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
-    print(done.stdout)
-    line = [x for x in done.stdout.splitlines() if x.startswith("DERIVATIVES ")][-1]
-    out = json.loads(line.removeprefix("DERIVATIVES "))
-    for d in out.values():
-        if "grad" in d:
-            d["grad"] = np.asarray(d["grad"])
-    return out
+    return {case: _case(case) for case in GRAD_CASES}
 
 
 @pytest.fixture(scope="module", params=list(GRAD_CASES))

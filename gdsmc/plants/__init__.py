@@ -11,12 +11,7 @@ from __future__ import annotations
 
 import importlib
 
-_ADAPTERS = {
-    "SoRoMoX": "soromox",
-    "StrainTarget": "soromox",
-    "tip_poses": "soromox",
-    "backbone": "soromox",
-}
+_ADAPTERS = {"SoRoMoX": "soromox"}
 
 __all__ = sorted(_ADAPTERS)
 
