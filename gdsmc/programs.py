@@ -14,26 +14,41 @@ exactly what the first run did (tested bit for bit against the plain `jit` path)
 XLA compile of the exported program still goes through JAX's own persistent cache when
 that is on (the shipped experiments turn both on).
 
-The key holds: the function's name; the tree structure of the arguments with the module
-and class of every node and the repr of every static field and non-array leaf; the shape,
-dtype and weak type of every array; `jax_enable_x64`, the default matmul precision, the
-dtype promotion rule and `EQX_ON_ERROR`; the backend; the versions of jax, jaxlib, numpy,
-diffrax, equinox, lineax and optimistix; and a hash of gdsmc's own source files. A
-program is not kept (it runs as usual, through `jit`) when its arguments contain a class
-defined outside those packages (your own plant or law: its code is not in the key), a
-repr that does not pin its value (an object address, a truncated array), a traced value,
-an array sharded over several devices, or when the export fails (e.g. a host callback).
+The key holds: the function's name; the tree structure of the arguments, each node's
+class and its static data (an `eqx.Module`'s static fields) walked recursively, with every
+non-array leaf; the shape, dtype and weak type of every array; every `jax.config` value as
+this thread sees it (none left out: a setting that cannot change a trace only costs a
+retrace when it changes); the EQX_* settings equinox's modules hold (read by equinox at
+its import: `os.environ` afterwards changes nothing); the backend; the versions of jax,
+jaxlib, numpy, diffrax, equinox, lineax and optimistix; and a hash of gdsmc's own source.
+
+A static value is pinned when it is None, a bool, int, float, complex or str, a numpy
+scalar or numeric dtype, a tuple, list, dict or frozenset of pinned values, a class defined
+in gdsmc, diffrax, equinox, lineax or optimistix (or a Python or numpy scalar type), an
+instance of such a class whose state (a dataclass's fields, as an `eqx.Module`'s, else its
+attributes) is pinned in turn, or a function such a package defines at top level or in a
+class, found again by its qualified name (a bound method: its instance pinned too).
+Anything else makes the program not kept (it runs as usual, through `jit`): a class of
+your own anywhere in the arguments (your plant, law or sampler: its code is not in the
+key), a lambda, closure or other function, an array or traced value inside a static field,
+an object of another package, a traced argument, an array sharded over several devices,
+or a program whose export fails (e.g. a host callback).
 Off by default: the library changes nothing until asked.
 """
 
 from __future__ import annotations
 
+import collections
+import dataclasses
+import enum
 import hashlib
 import importlib.metadata
 import os
 import pathlib
+import sys
 import tempfile
 import threading
+import types
 import warnings
 from collections.abc import Callable
 
@@ -43,23 +58,14 @@ import numpy as np
 
 from .params import is_traced
 
-# Classes from these packages may appear in a kept program's arguments: their code is in
-# the key (gdsmc's by a hash of its source, the others by their versions).
-_KNOWN_PACKAGES = (
-    "gdsmc",
-    "diffrax",
-    "equinox",
-    "jax",
-    "jaxlib",
-    "lineax",
-    "optimistix",
-    "numpy",
-    "builtins",
-    "collections",
-)
+# Classes and functions from these packages may appear in a kept program's static values:
+# their code is in the key (gdsmc's by a hash of its source, the others by their versions).
+_KNOWN_PACKAGES = ("gdsmc", "diffrax", "equinox", "lineax", "optimistix")
 _VERSIONED = ("jax", "jaxlib", "numpy", "diffrax", "equinox", "lineax", "optimistix")
-# JAX settings that change what a trace produces.
-_CONFIG = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_promotion")
+_SCALARS = (bool, int, float, complex, str)
+# Python's containers, as tree nodes and as static values (their own code is Python's).
+_CONTAINERS = (tuple, list, dict, type(None), collections.OrderedDict, collections.defaultdict)
+_DEPTH = 64  # deeper static values are not kept (a cycle, or nothing gdsmc builds)
 _SUFFIX = ".jaxexport"
 
 _directory: pathlib.Path | None = None
@@ -112,51 +118,142 @@ def _versions() -> str:
     return ";".join(out)
 
 
-def _environment_key() -> str:
-    global _environment
-    if _environment is None:
-        _environment = f"{_versions()};gdsmc-src={_source_hash()}"
-    config = ";".join(f"{name}={getattr(jax.config, name, None)}" for name in _CONFIG)
-    return (
-        f"{_environment};{config};EQX_ON_ERROR={os.environ.get('EQX_ON_ERROR', '')};"
-        f"backend={jax.default_backend()}"
-    )
-
-
 class _Uncacheable(Exception):
     pass
 
 
-def _pinned_repr(value) -> str:
-    text = repr(value)
-    if " at 0x" in text or "..." in text:
-        raise _Uncacheable(text[:80])
-    return text
+def _config_value(value) -> str:
+    """A JAX setting's value as text: JAX's enums by name, a device by its repr."""
+    if isinstance(value, enum.Enum):
+        return f"{type(value).__module__}.{type(value).__qualname__}.{value.name}"
+    try:
+        return _static(value)
+    except _Uncacheable:
+        text = repr(value)
+        if " at 0x" in text or "..." in text:
+            raise
+        return f"{type(value).__module__}.{type(value).__qualname__}:{text}"
 
 
-def _check_type(cls) -> str:
-    module = getattr(cls, "__module__", "") or ""
-    if module.split(".")[0] not in _KNOWN_PACKAGES:
-        raise _Uncacheable(f"{module}.{cls.__qualname__}")
-    return f"{module}.{cls.__qualname__}"
+def _equinox_settings() -> str:
+    """The EQX_* values equinox's modules hold: what equinox read from the environment
+    at its import (a later change to os.environ does not reach them)."""
+    found = []
+    for name, module in sorted(sys.modules.copy().items()):  # another thread may import
+        if module is None or name.split(".")[0] != "equinox":
+            continue
+        for attr, value in sorted(vars(module).copy().items()):
+            if attr.startswith("EQX_"):
+                found.append(f"{name}.{attr}={value!r}")
+    return ";".join(found)
+
+
+def _environment_key() -> str:
+    """Versions, gdsmc's source, every `jax.config` value (the thread's own, under a
+    context manager), equinox's settings and the backend."""
+    global _environment
+    if _environment is None:
+        _environment = f"{_versions()};gdsmc-src={_source_hash()}"
+    config = ";".join(f"{k}={_config_value(v)}" for k, v in sorted(jax.config.values.items()))
+    return f"{_environment};{config};{_equinox_settings()};backend={jax.default_backend()}"
+
+
+def _known(obj) -> str:
+    """The module-qualified name of a class or function defined in a known package."""
+    module = getattr(obj, "__module__", None) or ""
+    qualname = getattr(obj, "__qualname__", None) or ""
+    if module.split(".")[0] not in _KNOWN_PACKAGES or "<" in qualname:
+        raise _Uncacheable(f"{module}.{qualname}")
+    return f"{module}.{qualname}"
+
+
+def _function(fn) -> str:
+    """A function, by name: only one that its module defines at top level (or a class
+    there does), found again under that name; not a lambda, closure or local function."""
+    name = _known(fn)
+    found = sys.modules.get(fn.__module__)
+    for part in fn.__qualname__.split("."):
+        found = getattr(found, part, None)
+    if getattr(found, "__func__", found) is not fn:  # a classmethod is found bound
+        raise _Uncacheable(name)
+    return f"fn:{name}"
+
+
+def _instance(value, depth) -> str:
+    """An instance of a known package's class: its class and, recursively, its state
+    (a dataclass's fields, as an `eqx.Module`'s are, else its attributes and slots)."""
+    cls = type(value)
+    name = _known(cls)
+    if isinstance(value, enum.Enum):
+        return f"{name}.{value.name}"
+    if dataclasses.is_dataclass(value):
+        names = [f.name for f in dataclasses.fields(value)]
+    else:
+        slots = {s for c in cls.__mro__ for s in getattr(c, "__slots__", ())}
+        names = sorted(getattr(value, "__dict__", {})) + sorted(slots - {"__dict__", "__weakref__"})
+    # a subclass of a builtin (a str or a tuple, say) holds its value there
+    bases = [b for b in (*_SCALARS, tuple, list, dict, frozenset) if isinstance(value, b)]
+    state = [_static(bases[0](value), depth)] if bases else []
+    missing = object()
+    for attr in names:
+        field = getattr(value, attr, missing)
+        state.append(f"{attr}=" + ("-" if field is missing else _static(field, depth)))
+    return f"{name}{{{','.join(state)}}}"
+
+
+def _static(value, depth: int = 0) -> str:
+    """Text that pins a static value (tree-node data or a non-array leaf), recursively;
+    `_Uncacheable` for anything whose value or code the key cannot pin."""
+    if depth > _DEPTH:
+        raise _Uncacheable("too deep")
+    depth += 1
+    cls = type(value)
+    if value is None or cls in _SCALARS:
+        return f"{cls.__name__}:{value!r}"
+    if isinstance(value, np.generic) and cls.__module__ == "numpy" and value.dtype.kind in "biufc":
+        return f"np.{value.dtype.str}:{value.tobytes().hex()}"
+    if isinstance(value, np.dtype) and value.kind in "biufc":
+        return f"dtype:{value.str}"
+    if cls in (tuple, list):
+        return f"{cls.__name__}({','.join(_static(v, depth) for v in value)})"
+    if cls is frozenset:
+        return f"frozenset({','.join(sorted(_static(v, depth) for v in value))})"
+    if cls is dict:
+        items = (f"{_static(k, depth)}:{_static(v, depth)}" for k, v in value.items())
+        return f"dict({','.join(items)})"
+    if isinstance(value, type):
+        if value in _CONTAINERS + _SCALARS or (
+            issubclass(value, np.generic) and value.__module__ == "numpy"
+        ):
+            return f"class:{value.__module__}.{value.__name__}"
+        return f"class:{_known(value)}"
+    if isinstance(value, types.FunctionType):
+        return _function(value)
+    if isinstance(value, types.MethodType):
+        return f"method:{_static(value.__self__, depth)}.{_function(value.__func__)}"
+    if eqx.is_array(value) or is_traced(value):
+        raise _Uncacheable(f"an array among static values: {cls.__name__}")
+    return _instance(value, depth)
 
 
 def _describe_tree(treedef) -> str:
-    """The structure, with every node's module-qualified class and aux data."""
+    """The structure, with every node's class and its static data."""
     children = treedef.children()
     if treedef.num_nodes == 1 and treedef.num_leaves == 1 and not children:
         return "*"
-    node = treedef.node_data()
-    head = "" if node is None else f"{_check_type(node[0])}[{_pinned_repr(node[1])}]"
-    return f"{head}({','.join(_describe_tree(c) for c in children)})"
+    cls, data = treedef.node_data()
+    head = cls.__name__ if cls in _CONTAINERS else _known(cls)
+    return f"{head}[{_static(data)}]({','.join(_describe_tree(c) for c in children)})"
 
 
 def _leaf_key(leaf) -> str:
     if eqx.is_array(leaf):
-        aval = jax.typeof(leaf) if hasattr(jax, "typeof") else jax.core.get_aval(leaf)
+        try:
+            aval = jax.typeof(leaf) if hasattr(jax, "typeof") else jax.core.get_aval(leaf)
+        except TypeError as err:  # e.g. a numpy array of objects
+            raise _Uncacheable(str(err)[:80]) from err
         return f"A{aval.str_short()}{'w' if getattr(aval, 'weak_type', False) else ''}"
-    _check_type(type(leaf))
-    return f"L{type(leaf).__qualname__}:{_pinned_repr(leaf)}"
+    return f"L{_static(leaf)}"
 
 
 def program_key(name: str, args) -> str | None:

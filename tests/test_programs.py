@@ -1,28 +1,35 @@
 """gdsmc.programs: traced programs kept on disk. A kept program computes exactly what the
 plain `jit` path computes, a later process reads it instead of tracing, a damaged file is
 traced again and replaced, and nothing is kept whose code or values the key does not pin.
-The disk round trips run in child processes (`programs_child.py`), as the experiments do."""
+The disk round trips run in child processes (`programs_child.py`, `programs_stale_child.py`),
+as the experiments do: each starts fresh and reads the programs from disk."""
 
 import json
+import math
+import os
 import pathlib
 import subprocess
 import sys
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import Phase, given, settings
+from hypothesis import strategies as st
 
 import gdsmc
 from gdsmc import programs
 from gdsmc.simulate import ClosedLoop
 
 CHILD = pathlib.Path(__file__).with_name("programs_child.py")
+STALE = pathlib.Path(__file__).with_name("programs_stale_child.py")
 
 
-def _child(mode, directory):
+def _child(mode, directory, *extra, script=CHILD):
     proc = subprocess.run(
-        [sys.executable, str(CHILD), mode, str(directory)],
+        [sys.executable, str(script), mode, str(directory), *extra],
         capture_output=True,
         text=True,
         timeout=900,
@@ -93,7 +100,7 @@ def test_not_kept_under_a_trace_or_with_an_unpinned_value():
     seen = []
     jax.make_jaxpr(lambda lam: seen.append(programs.program_key("f", (lam, 1.0))) or lam)(1.0)
     assert seen == [None]
-    assert programs.program_key("f", (jnp.ones(2), lambda x: x)) is None  # an address
+    assert programs.program_key("f", (jnp.ones(2), lambda x: x)) is None  # a lambda
     assert programs.program_key("f", (jnp.ones(2), np.arange(2000.0))) is not None
     assert programs.program_key("f", (jnp.ones(2), 1.0)) is not None
 
@@ -102,3 +109,159 @@ def test_off_by_default_and_bad_directory():
     assert programs.program_cache_dir() is None
     with pytest.raises((OSError, ValueError)):
         programs.enable_program_cache("/proc/gdsmc-not-writable")
+
+
+class Heavier(eqx.Module):
+    """A user's sampler: its class, and what its value does, live outside gdsmc."""
+
+    f: jax.Array
+
+    def __call__(self, key):
+        return ARM
+
+
+def _users_sampler(key):
+    return ARM
+
+
+def _with(conditions):
+    """Arguments that hold a `Conditions` (whose sampler is a static field)."""
+    return (*_args(), conditions)
+
+
+@pytest.mark.filterwarnings("ignore:A JAX array is being set as static")
+def test_a_static_value_the_key_cannot_pin_is_not_kept():
+    """A sampler is a static field of `Conditions`: what it holds is walked, not its repr."""
+    samplers = {
+        "a user class (its repr pins f, not its code)": Heavier(3.0),
+        "a user class whose repr Heavier(f=weak_f64[]) hides f": Heavier(jnp.asarray(3.0)),
+        "gdsmc's class holding arrays inside a static field": gdsmc.Step(REF.start, REF.qf),
+        "a lambda": lambda key: ARM,
+        "a user's function": _users_sampler,
+    }
+    assert programs.program_key("value", _with(gdsmc.Conditions())) is not None
+    kept = [
+        why
+        for why, sampler in samplers.items()
+        if programs.program_key("value", _with(gdsmc.Conditions(sampler=sampler))) is not None
+    ]
+    assert kept == []
+
+
+@pytest.mark.filterwarnings("ignore:A JAX array is being set as static")
+def test_static_values_are_pinned_recursively_by_value_and_by_name():
+    def key(**kwargs):
+        return programs.program_key("value", _with(gdsmc.Conditions(**kwargs)))
+
+    by_function = {key(sampler=fn) for fn in (gdsmc.default_step, gdsmc.simulate)}
+    assert None not in by_function and len(by_function) == 2  # gdsmc's functions, by name
+    noises = [
+        gdsmc.BandLimitedWhiteNoise(1.0, ts, jax.random.key(0), 2)  # a static sample time
+        for ts in (np.float64(0.01), np.float64(0.02), 0.01)
+    ]
+    by_scalar = {programs.program_key("f", (jnp.ones(2), noise)) for noise in noises}
+    assert None not in by_scalar and len(by_scalar) == 3  # numpy scalars by dtype and bits
+    assert programs.program_key("f", (jnp.ones(2), (1.0, (2, "a")))) != programs.program_key(
+        "f", (jnp.ones(2), (1.0, (2, "b")))
+    )
+
+
+def test_the_key_holds_every_jax_setting_and_equinox_s_own_settings(monkeypatch):
+    """Every boolean `jax.config` value, flipped alone, changes the key; so do equinox's
+    EQX_ON_ERROR as equinox holds it, not the environment variable after import."""
+    args = (jnp.ones(2),)  # made before any flag changes (one forbids running anything)
+    key = programs.program_key("f", args)
+    same = []
+    for name, value in sorted(jax.config.values.items()):
+        if type(value) is not bool:
+            continue
+        try:
+            jax.config.update(name, not value)
+            if programs.program_key("f", args) == key:
+                same.append(name)
+        finally:
+            jax.config.update(name, value)
+    assert same == []
+    assert programs.program_key("f", args) == key
+    with jax.default_matmul_precision("highest"):  # a thread's own setting
+        assert programs.program_key("f", args) != key
+    monkeypatch.setenv("EQX_ON_ERROR", "breakpoint" if os.environ.get("EQX_ON_ERROR") else "nan")
+    assert programs.program_key("f", args) == key
+    errors = sys.modules["equinox._errors"]
+    monkeypatch.setattr(errors, "EQX_ON_ERROR", "off" if errors.EQX_ON_ERROR != "off" else "nan")
+    assert programs.program_key("f", args) != key
+
+
+@pytest.fixture(scope="module")
+def stale(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("stale")
+    keep = _child("keep", directory, script=STALE)
+    return keep, _child("check", directory, script=STALE)
+
+
+def test_a_user_sampler_gets_its_own_value_not_a_kept_program_of_another(stale):
+    """Conditions(sampler=Heavier(f=3)) after a process kept f = 1's: the uncached cost."""
+    keep, check = stale
+    plain, cached = check["value"]
+    assert abs(plain - keep["value"]) > 1e-3  # f = 3 costs other than f = 1: stale would show
+    assert cached == plain
+
+
+def test_a_flipped_jax_flag_gets_a_fresh_trace_not_the_kept_program(stale):
+    """jax_threefry_partitionable flipped after a noisy simulate was kept: the fresh noise."""
+    keep, check = stale
+    plain, cached = check["q"]
+    assert not np.allclose(plain, keep["q"])  # the flag changes the noise
+    np.testing.assert_array_equal(cached, plain)
+
+
+def test_equinox_settings_are_what_equinox_read_at_import(tmp_path):
+    """A NaN-on-error program kept by one process is not run by a process whose equinox
+    read EQX_ON_ERROR=raise at import (and whose os.environ says nan afterwards)."""
+    kept = _child("eqx-nan", tmp_path, script=STALE)
+    assert math.isnan(kept["check"]) and kept["files"] == ["checked"]
+    plain, cached = _child("eqx-raise", tmp_path, script=STALE)["check"]
+    assert plain == "EquinoxRuntimeError"
+    assert cached == plain
+
+
+PROBLEMS = st.fixed_dictionaries(
+    {
+        "switching": st.sampled_from(["tanh", "sat"]),
+        "points": st.sampled_from([2, 3]),
+        "noise": st.booleans(),
+        "f": st.one_of(st.none(), st.sampled_from([0.5, 2.0, 3.0])),
+        "partitionable": st.booleans(),
+        "lam": st.floats(2.0, 8.0),
+    }
+)
+
+
+def _twin(spec):
+    """The same problem changed only where a key that missed a value would not see it:
+    the user sampler's f, else (noisy) the PRNG flag, else λ (an array: one program)."""
+    twin = dict(spec)
+    if spec["f"] is not None:
+        twin["f"] = spec["f"] + 1.0
+    elif spec["noise"]:
+        twin["partitionable"] = not spec["partitionable"]
+    else:
+        twin["lam"] = spec["lam"] + 1.0
+    return twin
+
+
+def test_random_problems_give_their_uncached_values_with_the_cache_on(tmp_path):
+    """Drawn problems (a static switch, the save points, noise, a user sampler's field, a
+    JAX flag), each with a twin, run in order in one fresh process sharing one cache:
+    every cached cost equals the same process's uncached one."""
+    drawn = []
+
+    @settings(max_examples=4, deadline=None, database=None, phases=[Phase.generate])
+    @given(PROBLEMS)
+    def draw(spec):
+        drawn.extend([spec, _twin(spec)])
+
+    draw()
+    values = _child("problems", tmp_path, json.dumps(drawn), script=STALE)["values"]
+    wrong = [(spec, v) for spec, v in zip(drawn, values, strict=True) if v[0] != v[1]]
+    assert wrong == []
