@@ -149,20 +149,33 @@ class TuningConfig:
 
     steps: int = 60
     """iterations"""
-    optimizer: Literal["armijo", "sgd", "adam"] = "armijo"
+    optimizer: Literal["armijo", "sgd", "adam", "lm", "lbfgs", "adam-schedule"] = "armijo"
     """armijo: plain gradient descent (the paper's eq 51-52) with a backtracking line
-    search (gdsmc.ArmijoDescent, tune's default); sgd: fixed-step gradient descent"""
+    search (gdsmc.ArmijoDescent; the experiments' documented runs); sgd: fixed-step
+    gradient descent; lm: Levenberg-Marquardt on the cost's residuals
+    (gdsmc.LevenbergMarquardt, tune's default); lbfgs: gdsmc.LBFGS; adam-schedule: adam
+    with a decaying step (gdsmc.ScheduledAdam)"""
     learning_rate: float = 0.5
-    """step size on J/J0 in log-gains (armijo: the first trial step)"""
+    """step size on J/J0 in log-gains (armijo and lbfgs: the first trial step;
+    adam-schedule: the initial rate; lm: unused)"""
+    damping: float = 1e-3
+    """lm: the initial damping μ (gdsmc.LevenbergMarquardt.damping)"""
+    memory: int = 10
+    """lbfgs: curvature pairs kept (gdsmc.LBFGS.memory)"""
     gradient: Literal["autodiff", "forward", "reverse", "fd"] = "autodiff"
     """exact (autodiff, forward, reverse) or central finite differences (fd)"""
 
     def build(self):
         """The `optimizer=` for gdsmc.tune (imports lazily, like SolverConfig.build)."""
-        if self.optimizer == "armijo":
+        if self.optimizer in ("armijo", "lm", "lbfgs", "adam-schedule"):
             import gdsmc
 
-            return gdsmc.ArmijoDescent(step=self.learning_rate)
+            return {
+                "armijo": lambda: gdsmc.ArmijoDescent(step=self.learning_rate),
+                "lm": lambda: gdsmc.LevenbergMarquardt(damping=self.damping),
+                "lbfgs": lambda: gdsmc.LBFGS(memory=self.memory, step=self.learning_rate),
+                "adam-schedule": lambda: gdsmc.ScheduledAdam(learning_rate=self.learning_rate),
+            }[self.optimizer]()
         import optax
 
         return getattr(optax, self.optimizer)(self.learning_rate)

@@ -194,7 +194,6 @@ class _Setup:
 
 def setup(cfg: Config) -> _Setup:
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     import gdsmc
@@ -206,15 +205,17 @@ def setup(cfg: Config) -> _Setup:
     ref = gdsmc.default_step(arm, cfg.reference.amplitude)
     t1 = cfg.reference.t1
     k_noise, k_arm, k_sweep = jax.random.split(jax.random.key(cfg.seed), 3)
-    # One disturbance for every controller: 40% of the paper SMC's nominal u RMS.
-    paper_u = gdsmc.simulate(arm, families()["paper SMC"][0], ref, t1).u
-    std = cfg.noise_level * jnp.sqrt(jnp.mean(paper_u**2, axis=0))
+    # One disturbance for every controller: 40% of the paper SMC's nominal u RMS (the
+    # time RMS over [0, t1], gdsmc.relative_noise's rule).
+    noise = gdsmc.relative_noise(
+        arm, families()["paper SMC"][0], ref, t1, cfg.noise_level, cfg.noise_sample_time, k_noise
+    )
     return _Setup(
         arm=arm,
         ref=ref,
         t1=t1,
-        std=std,
-        noise=gdsmc.noise_for_std(std, cfg.noise_sample_time, k_noise),
+        std=noise.std,
+        noise=noise,
         uncertain=arm.perturbed(k_arm, cfg.uncertainty),
         sweep_keys=jax.random.split(k_sweep, cfg.sweep),
         ts=np.linspace(0.0, t1, int(round(t1 / cfg.save_dt)) + 1),
@@ -232,7 +233,12 @@ def run_family(cfg: Config, s: _Setup, name: str) -> dict:
     t = time.perf_counter()
     start, paths = families()[name]
     print(f"{name}: tuning {', '.join(paths)} ({cfg.steps} steps)...", flush=True)
-    result = gdsmc.tune(s.arm, start, s.ref, s.t1, tunable=paths, steps=cfg.steps, progress=False)
+    # The step rule the documented comparison was made with (tune's default before
+    # Levenberg-Marquardt), so that docs/compare_results.md reproduces.
+    result = gdsmc.tune(
+        s.arm, start, s.ref, s.t1, tunable=paths, steps=cfg.steps, progress=False,
+        optimizer=gdsmc.ArmijoDescent(),
+    )  # fmt: skip
     tuned, history = result.best, np.asarray(result.history["cost"])
     res, trajs = {}, {}
     for cond, plant, dist in (

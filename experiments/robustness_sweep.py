@@ -4,8 +4,10 @@ perturbed arms and noise seeds (beyond the paper's single noise realisation).
     python experiments/robustness_sweep.py [--quick] [--sweep.n 1000] [--workers 2] [--out DIR]
 
 Writes metrics.npz (per-sample metrics, per controller and noise level), summary.json
-(mean, std, p5, p50, p95 over the ok samples, and the failure counts), results.md and
-box plots of RMS error and overshoot.
+(mean, std, p5, p50, p95 over the ok samples, and the failure counts; a metric an ok
+sample never reaches, such as the settling time of a run not settled by t1, counts as
+later than every value, null (inf) in the JSON, with the fraction `reached` beside it),
+results.md and box plots of RMS error and overshoot.
 """
 
 from __future__ import annotations

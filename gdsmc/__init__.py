@@ -17,7 +17,11 @@ from .controllers import ComputedTorqueController as ComputedTorqueController
 from .controllers import LinearPID as LinearPID
 from .controllers import SlidingModeController as SlidingModeController
 from .cost import TrackingCost as TrackingCost
+from .descent import LBFGS as LBFGS
+from .descent import AbstractStepRule as AbstractStepRule
 from .descent import ArmijoDescent as ArmijoDescent
+from .descent import LevenbergMarquardt as LevenbergMarquardt
+from .descent import ScheduledAdam as ScheduledAdam
 from .disturbances import BandLimitedWhiteNoise as BandLimitedWhiteNoise
 from .disturbances import noise_for_std as noise_for_std
 from .dynamics import ContinuumArm as ContinuumArm
@@ -39,6 +43,8 @@ from .references import default_step as default_step
 from .rkc import RKC as RKC
 from .rosenbrock import Rodas4 as Rodas4
 from .rosenbrock import Rodas5P as Rodas5P
+from .serialize import load as load
+from .serialize import save as save
 from .simulate import RK4 as RK4
 from .simulate import ClosedLoop as ClosedLoop
 from .simulate import FixedStep as FixedStep
@@ -70,6 +76,7 @@ __all__ = [
     "AbstractController",
     "AbstractReaching",
     "AbstractReference",
+    "AbstractStepRule",
     "AbstractSurface",
     "AdaptiveRate",
     "ArmParams",
@@ -83,6 +90,8 @@ __all__ = [
     "ExponentialRate",
     "FastTerminalSurface",
     "FixedStep",
+    "LBFGS",
+    "LevenbergMarquardt",
     "LinearPID",
     "LinearSurface",
     "NonsingularTerminalSurface",
@@ -94,6 +103,7 @@ __all__ = [
     "RKC",
     "Rodas4",
     "Rodas5P",
+    "ScheduledAdam",
     "Sinusoid",
     "SlidingModeController",
     "SmoothStep",
@@ -107,8 +117,10 @@ __all__ = [
     "default_solver",
     "default_step",
     "forward_dynamics",
+    "load",
     "noise_for_std",
     "relative_noise",
+    "save",
     "simulate",
     "sweep",
     "tune",

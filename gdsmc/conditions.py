@@ -22,10 +22,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, PRNGKeyArray
+from jaxtyping import Array, Float, PRNGKeyArray
 
 from .disturbances import noise_for_std
 from .dynamics import Plant
+from .params import is_traced
 from .simulate import relative_noise, simulate
 
 DEFAULT_NOISE_SAMPLE_TIME = 0.005  # s: the noise sample time Ts when none is given
@@ -48,36 +49,48 @@ class Conditions(eqx.Module):
       replaces the built-in perturbation: any distribution of plants a user wants.
     - `noise_std`: the calibrated per-channel noise std; set by `calibrated`, not by hand.
 
+    `uncertainty` and `noise_level` are array leaves (0-d), so conditions that differ only
+    in their values run the same compiled programs (a sweep over noise levels compiles its
+    chunk program once). What selects code stays static: whether there is noise at all
+    (`noise_level` None or not), whether the plant is perturbed (`perturbs_plant`: a
+    sampler, or an uncertainty other than 0, fixed at construction; a traced uncertainty
+    counts as perturbed), the sample time and the sampler.
+
     Refuses (`ValueError` naming the field and value) an uncertainty outside [0, 1), a
     negative or non-finite noise level, a non-positive sample time and a sampler that is not
     callable.
     """
 
-    uncertainty: float = eqx.field(static=True, default=0.0)
-    noise_level: float | None = eqx.field(static=True, default=None)
-    noise_sample_time: float = eqx.field(static=True, default=DEFAULT_NOISE_SAMPLE_TIME)
-    sampler: Callable[[PRNGKeyArray], Plant] | None = eqx.field(static=True, default=None)
-    noise_std: Array | None = None
+    uncertainty: Float[Array, ""]
+    noise_level: Float[Array, ""] | None
+    noise_sample_time: float = eqx.field(static=True)
+    sampler: Callable[[PRNGKeyArray], Plant] | None = eqx.field(static=True)
+    noise_std: Array | None
+    perturbs_plant: bool = eqx.field(static=True, repr=False)
 
-    def __check_init__(self):
-        u = self.uncertainty
-        if isinstance(u, bool) or not (np.isfinite(float(u)) and 0 <= float(u) < 1):
-            raise ValueError(f"Conditions.uncertainty must be in [0, 1), got {u!r}")
-        lvl = self.noise_level
-        if lvl is not None and (isinstance(lvl, bool) or not (np.isfinite(lvl) and lvl >= 0)):
-            raise ValueError(f"Conditions.noise_level must be None or >= 0, got {lvl!r}")
-        ts = self.noise_sample_time
+    def __init__(
+        self,
+        uncertainty=0.0,
+        noise_level=None,
+        noise_sample_time: float = DEFAULT_NOISE_SAMPLE_TIME,
+        sampler: Callable[[PRNGKeyArray], Plant] | None = None,
+        noise_std: Array | None = None,
+    ):
+        _check_level("uncertainty", uncertainty, "be in [0, 1)", lambda u: 0 <= u < 1)
+        if noise_level is not None:
+            _check_level("noise_level", noise_level, "be None or >= 0", lambda x: x >= 0)
+        ts = noise_sample_time
         if isinstance(ts, bool) or not (np.isfinite(float(ts)) and float(ts) > 0):
             raise ValueError(f"Conditions.noise_sample_time must be > 0, got {ts!r}")
-        if self.sampler is not None and not callable(self.sampler):
-            raise ValueError(
-                f"Conditions.sampler must be a callable key -> plant, got {self.sampler!r}"
-            )
-
-    @property
-    def perturbs_plant(self) -> bool:
-        """Whether sample plants differ from the nominal plant."""
-        return self.sampler is not None or float(self.uncertainty) > 0
+        if sampler is not None and not callable(sampler):
+            raise ValueError(f"Conditions.sampler must be a callable key -> plant, got {sampler!r}")
+        self.uncertainty = _as_level(uncertainty)
+        self.noise_level = None if noise_level is None else _as_level(noise_level)
+        self.noise_sample_time = float(ts)
+        self.sampler = sampler
+        self.noise_std = noise_std
+        traced = is_traced(uncertainty)
+        self.perturbs_plant = sampler is not None or traced or float(uncertainty) != 0
 
     @property
     def random(self) -> bool:
@@ -88,12 +101,12 @@ class Conditions(eqx.Module):
         """Refuse, before any compilation, a plant that cannot be perturbed and a sampler
         whose plants have another state dimension than `plant` (shapes only, by
         `jax.eval_shape`: nothing is compiled)."""
-        if self.sampler is None and float(self.uncertainty) > 0:
+        if self.sampler is None and self.perturbs_plant:
             if not callable(getattr(plant, "perturbed", None)):
                 raise ValueError(
-                    f"Conditions.uncertainty={self.uncertainty!r} needs a plant that can be "
-                    f"perturbed: {type(plant).__name__} has no perturbed(key, rel) method; "
-                    "define one, or pass Conditions(sampler=key -> plant)"
+                    f"Conditions.uncertainty={float(self.uncertainty)!r} needs a plant that "
+                    f"can be perturbed: {type(plant).__name__} has no perturbed(key, rel) "
+                    "method; define one, or pass Conditions(sampler=key -> plant)"
                 )
         if self.sampler is not None:
             q0 = jnp.asarray(q0)
@@ -123,7 +136,9 @@ class Conditions(eqx.Module):
     ) -> Conditions:
         """These conditions with `noise_std` computed (once) from the nominal undisturbed
         loop: `plant` under `controller` with `model` (None: the certain case), as
-        `relative_noise` does. Without noise, or already calibrated: unchanged."""
+        `relative_noise` does: level × the time RMS of u over [0, t1], on a grid of its own
+        (a `ts` among `simulate_kwargs`, the caller's save grid, does not change it).
+        Without noise, or already calibrated: unchanged."""
         if self.noise_level is None or self.noise_std is not None:
             return self
         noise = relative_noise(
@@ -158,7 +173,7 @@ class Conditions(eqx.Module):
         k_plant, k_noise = jax.random.split(jax.random.fold_in(key, i))
         if self.sampler is not None:
             plant_i = self.sampler(k_plant)
-        elif float(self.uncertainty) > 0:
+        elif self.perturbs_plant:
             plant_i = plant.perturbed(k_plant, self.uncertainty)
         else:
             plant_i = plant
@@ -203,6 +218,26 @@ class Conditions(eqx.Module):
 
 
 _KEY = jax.random.key(0)
+
+
+def _check_level(name: str, value, rule: str, inside: Callable[[float], bool]) -> None:
+    """Refuse a `value` of `Conditions.<name>` that is not a finite real scalar `inside`
+    its range (a bool and a string are refused too); a traced value cannot be checked."""
+    if is_traced(value):
+        return
+    scalar = not isinstance(value, (bool, str)) and np.ndim(value) == 0
+    try:
+        x = float(value) if scalar else np.nan
+    except (TypeError, ValueError):
+        x = np.nan
+    if not (np.isfinite(x) and inside(x)):
+        raise ValueError(f"Conditions.{name} must {rule}, got {value!r}")
+
+
+def _as_level(value) -> Array:
+    """A level as a 0-d array leaf: a concrete value as a weakly typed float (the dtype a
+    Python float gets), so every value gives the same program."""
+    return jnp.asarray(value) if is_traced(value) else jnp.asarray(float(value))
 
 
 def as_conditions(

@@ -60,7 +60,8 @@ class AbstractController(eqx.Module):
         return ()
 
     def __call__(self, model, q, qd, q_d, qd_d, qdd_d, z=None, state=()) -> Float[Array, " m"]:
-        """Actuator inputs F = B(q)⁻¹ u (B = `model.input_matrix`, square and invertible)."""
+        """Actuator inputs F = B(q)⁻¹ u (B = `model.input_matrix`, square and invertible:
+        `simulate` refuses an under-actuated plant before it traces anything)."""
         u = self.generalized_force(model, q, qd, q_d, qd_d, qdd_d, z, state)
         return solve_input(model, q, u)
 
@@ -207,6 +208,10 @@ class ComputedTorqueController(AbstractController):
         check_values("ComputedTorqueController", "kp", self.kp, nonneg=True)
         check_values("ComputedTorqueController", "kd", self.kd, positive=True)
 
+    def init_state(self, n):
+        check_coordinates(self, n)
+        return ()
+
     def sliding_surface(self, q, qd, q_d, qd_d, z=None):
         """ė + (k_p/k_d) e: the first-order filter of the error the PD law contracts."""
         e = q - q_d
@@ -237,6 +242,10 @@ class LinearPID(AbstractController):
         check_values("LinearPID", "kp", self.kp, nonneg=True)
         check_values("LinearPID", "ki", self.ki, nonneg=True)
         check_values("LinearPID", "kd", self.kd, positive=True)
+
+    def init_state(self, n):
+        check_coordinates(self, n)
+        return ()
 
     def sliding_surface(self, q, qd, q_d, qd_d, z=None):
         """ė + (k_p e + k_i z)/k_d: the error combination the PID law drives to zero."""

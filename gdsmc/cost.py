@@ -63,3 +63,25 @@ class TrackingCost(eqx.Module):
         return (
             self.w_error * t["error"] + self.w_effort * t["effort"] + self.w_chatter * t["chatter"]
         )
+
+    def residuals(self, traj: Trajectory, reference: AbstractReference) -> Float[Array, " R"]:
+        """The residuals r of J, flat, with J = r·r (to rounding): J is a weighted sum of
+        squares, each term's weight the cost's (`w_error`, `w_effort`, `w_chatter`, all
+        ≥ 0) times its quadrature weight in the time average (trapezoid weights on the grid
+        for e/a and F, the interval's share of the run for Ḟ), so r holds each scaled
+        error, force and force rate times the square root of its weight: first the T × n
+        errors, then the T × m forces, then the (T - 1) × m rates, time-major. What
+        Gauss–Newton and Levenberg–Marquardt (`gdsmc.LevenbergMarquardt`) descend on."""
+        ts = traj.ts
+        dt = jnp.diff(ts)
+        span = ts[-1] - ts[0]
+        # trapezoid: (x_0 dt_0 + x_T dt_{T-1} + Σ_k x_k (dt_{k-1} + dt_k)) / 2
+        w = jnp.concatenate([dt[:1], dt[1:] + dt[:-1], dt[-1:]]) / (2 * span)
+        e = traj.e / self.error_scale(reference, ts[-1])[None, :]
+        F_rate = jnp.diff(traj.F, axis=0) / dt[:, None]
+        parts = (
+            jnp.sqrt(self.w_error * w)[:, None] * e,
+            jnp.sqrt(self.w_effort * w)[:, None] * traj.F,
+            jnp.sqrt(self.w_chatter * dt / span)[:, None] * F_rate,
+        )
+        return jnp.concatenate([part.ravel() for part in parts])

@@ -43,6 +43,11 @@ STEADY_STATE_FRACTION = 0.1
 # `summary`'s reaching_time: ‖S‖₂ down to this fraction of its largest value.
 REACHED_FRACTION = 0.01
 
+# The `summary` metrics that are NaN on a good run that never gets there (never settles,
+# never reaches the surface): "not reached", not a failure. Every other `summary` metric is
+# finite on a run whose saved values are.
+UNREACHED_KEYS = ("settling_time", "reaching_time")
+
 # The scalar headline numbers of a run: what sweeps keep per sample and tables report.
 HEADLINE_KEYS = (
     "rms_error",
@@ -198,8 +203,12 @@ def summary(traj, reference) -> dict[str, Array]:
       variation of the actuator inputs per second (N/s). It depends on the grid (a finer
       grid sees more of a fast oscillation): compare runs saved on the same grid.
     - `control_effort`: ∫ Σ_j F_j² dt by the trapezoid rule (N² s).
-    - `reaching_time`: the first saved t with ‖S(t)‖₂ ≤ 0.01 max_t ‖S(t)‖₂ (s); NaN if
-      never.
+    - `reaching_time`: the first saved t at or after the peak of ‖S(t)‖₂ with ‖S(t)‖₂ ≤
+      0.01 max_t ‖S(t)‖₂ (s, on the run's clock, as `settling_time`): the end of the
+      reaching phase. A run that starts at rest on the reference has S = 0 until the
+      reference first moves (a `Step` at t0 > 0, a `SmoothStep`), so the peak, and the
+      search, come after that move. NaN if ‖S‖ never comes back within 1% of its peak,
+      and on a failed run (`traj.ok` False, or a non-finite ‖S‖).
     - `steady_state_error`: the mean of ‖e(t)‖₂ over the saved t ≥ t_0 + 0.9 (t_end - t_0)
       (not `step_info`'s |y[-1] - yf| of the same name, which is per joint at the last
       sample).
@@ -225,8 +234,7 @@ def summary(traj, reference) -> dict[str, Array]:
 
     dF_dt = jnp.diff(F, axis=0) / jnp.diff(ts)[:, None]
     duration = ts[-1] - ts[0]
-    S_norm = jnp.linalg.norm(jnp.asarray(traj.S), axis=1)
-    reached, any_reached = _first_true(S_norm <= REACHED_FRACTION * jnp.max(S_norm))
+    reaching_time = _reaching_time(ts, jnp.asarray(traj.S), getattr(traj, "ok", True))
     late = ts >= ts[0] + (1 - STEADY_STATE_FRACTION) * duration
     e_norm = jnp.linalg.norm(e, axis=1)
     return {
@@ -242,6 +250,17 @@ def summary(traj, reference) -> dict[str, Array]:
         "chattering": jnp.mean(jnp.abs(dF_dt)),
         "chattering_index": jnp.sum(jnp.abs(jnp.diff(F, axis=0))) / duration,
         "control_effort": jnp.trapezoid(jnp.sum(F**2, axis=1), ts),
-        "reaching_time": jnp.where(any_reached, ts[reached], jnp.nan),
+        "reaching_time": reaching_time,
         "steady_state_error": jnp.mean(e_norm, where=late),
     }
+
+
+def _reaching_time(ts, S, ok) -> Array:
+    """`summary`'s reaching_time: the first saved t from the peak of ‖S‖₂ on with ‖S‖₂ ≤
+    `REACHED_FRACTION` of that peak; NaN if none, or if the run failed."""
+    S_norm = jnp.linalg.norm(S, axis=1)
+    peak = jnp.argmax(S_norm)
+    after = jnp.arange(S_norm.shape[0]) >= peak
+    reached, any_reached = _first_true(after & (S_norm <= REACHED_FRACTION * S_norm[peak]))
+    valid = any_reached & jnp.asarray(ok) & jnp.all(jnp.isfinite(S_norm))
+    return jnp.where(valid, ts[reached], jnp.nan)

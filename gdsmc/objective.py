@@ -23,7 +23,9 @@ loop").
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import math
 from collections.abc import Callable, Sequence
 
 import diffrax
@@ -39,7 +41,9 @@ from .conditions import Conditions, check_noise_or_disturbance
 from .cost import TrackingCost
 from .dynamics import Plant
 from .parallel import check_workers, default_workers, thread_map
+from .params import as_float_array
 from .references import AbstractReference
+from .simulate import check_closed_loop
 
 GRADIENTS = ("autodiff", "forward", "reverse", "fd")
 # "autodiff" resolves to the mode that makes a tuning run fastest for the 12 gains of the
@@ -76,11 +80,58 @@ def to_unbounded(value, bounds):
 
 
 def from_unbounded(x, bounds):
-    """The inverse of `to_unbounded`."""
+    """The inverse of `to_unbounded`, strictly inside the domain for every finite x.
+
+    In floating point exp and the sigmoid saturate (sigmoid(40) rounds to 1, exp(710) to
+    inf, exp(-746) to 0), so the value is clipped to the domain's representable inside: for
+    an interval (lo, hi), to [the float after lo, the float before hi], or the smallest
+    normal float away from an endpoint at 0 (XLA's CPU code flushes subnormals to zero);
+    for a positive parameter, to [the smallest normal float, the largest finite float] (so
+    its reciprocal is finite too). The clip changes nothing where the map does not
+    saturate; where it does, the true derivative is below the float's resolution and the
+    clipped one is 0.
+    """
+    x = as_float_array(x)
+    tiny = jnp.finfo(x.dtype).tiny
     if bounds is None:
-        return jnp.exp(x)
-    lo, hi = bounds
-    return lo + (hi - lo) * jax.nn.sigmoid(x)
+        return jnp.clip(jnp.exp(x), tiny, jnp.finfo(x.dtype).max)
+    lo, hi = (jnp.asarray(b, x.dtype) for b in bounds)
+    value = lo + (hi - lo) * jax.nn.sigmoid(x)
+    low = jnp.maximum(jnp.nextafter(lo, hi), lo + tiny)
+    high = jnp.minimum(jnp.nextafter(hi, lo), hi - tiny)
+    return jnp.clip(value, low, high)
+
+
+def tunable_paths(controller) -> tuple[str, ...]:
+    """The dotted paths of the controller's floating array fields (`"surface.lam"`,
+    `"reaching.k1"`, ...), after the aliases its class reads through to them (`"lam"`,
+    `"K"` of the paper's controller)."""
+    fields = []
+
+    def walk(module, prefix):
+        for f in dataclasses.fields(module):
+            v = getattr(module, f.name, None)
+            if isinstance(v, eqx.Module):
+                walk(v, f"{prefix}{f.name}.")
+            elif isinstance(v, jax.Array) and jnp.issubdtype(v.dtype, jnp.floating):
+                fields.append(f"{prefix}{f.name}")
+
+    walk(controller, "")
+    leaves = [id(get_path(controller, p)) for p in fields]
+    aliases = [
+        name
+        for name in dir(type(controller))
+        if isinstance(getattr(type(controller), name), property)
+        and id(_get_or_none(controller, name)) in leaves
+    ]
+    return tuple(aliases + fields)
+
+
+def _get_or_none(obj, name):
+    try:
+        return getattr(obj, name)
+    except Exception:  # an alias to a field this instance's parts lack
+        return None
 
 
 def check_tunable(where: str, controller, tunable) -> tuple[str, ...]:
@@ -99,7 +150,8 @@ def check_tunable(where: str, controller, tunable) -> tuple[str, ...]:
         if not isinstance(value, jax.Array) or not jnp.issubdtype(value.dtype, jnp.floating):
             raise ValueError(
                 f"{where}: tunable field {path!r} is not an array field of "
-                f"{type(controller).__name__}"
+                f"{type(controller).__name__}; its tunable paths are "
+                f"{', '.join(tunable_paths(controller))}"
             )
         v, bounds = np.asarray(value), interval(controller, path)
         lo, hi = (0.0, np.inf) if bounds is None else bounds
@@ -143,13 +195,11 @@ class _Problem(eqx.Module):
             lambda c: [get_path(c, p) for p in self.tunable], self.controller, values
         )
 
-    def loss(self, theta, key, adjoint=None):
-        """(mean cost, all solves ok) at `theta`, conditions drawn from `key`."""
+    def _runs(self, theta, key, adjoint, measure):
+        """(measure(trajectory), ok) of each condition's closed loop at `theta` (a leading
+        batch axis), or of the one nominal run when `batch` is None."""
         _TRACES[0] += 1  # runs only while tracing
         ctrl = self.controller_at(theta)
-        if adjoint is None:
-            forward = self.mode == "forward"
-            adjoint = diffrax.ForwardMode() if forward else diffrax.RecursiveCheckpointAdjoint()
 
         def one(i):
             traj = self.conditions.run(
@@ -164,12 +214,33 @@ class _Problem(eqx.Module):
                 adjoint=adjoint,
                 **self.simulate_kwargs,
             )
-            return self.cost(traj, self.reference), traj.ok
+            return measure(traj), traj.ok
 
         if self.batch is None:
             return one(0)
-        c, ok = jax.vmap(one)(jnp.arange(self.batch, dtype=jnp.int32))
+        return jax.vmap(one)(jnp.arange(self.batch, dtype=jnp.int32))
+
+    def loss(self, theta, key, adjoint=None):
+        """(mean cost, all solves ok) at `theta`, conditions drawn from `key`."""
+        if adjoint is None:
+            forward = self.mode == "forward"
+            adjoint = diffrax.ForwardMode() if forward else diffrax.RecursiveCheckpointAdjoint()
+        c, ok = self._runs(theta, key, adjoint, lambda traj: self.cost(traj, self.reference))
+        if self.batch is None:
+            return c, ok
         return jnp.mean(c), jnp.all(ok)
+
+    def residuals(self, theta, key, adjoint):
+        """(mean cost, residuals, all solves ok) at `theta`: with a batch, each
+        condition's residuals divided by sqrt(batch), stacked, so that r·r is the mean."""
+
+        def measure(traj):
+            return self.cost(traj, self.reference), self.cost.residuals(traj, self.reference)
+
+        (c, r), ok = self._runs(theta, key, adjoint, measure)
+        if self.batch is None:
+            return c, r, ok
+        return jnp.mean(c), jnp.ravel(r) / math.sqrt(self.batch), jnp.all(ok)
 
 
 @programs.kept("value", outputs=2)
@@ -210,11 +281,14 @@ def _costs(problem: _Problem, theta, X, key):
 
 
 def _groups(X, workers):
-    """The rows of X (numpy) in `workers` groups of one size, the last padded with its
-    own last row, so that one compiled program serves every group."""
-    size = -(-X.shape[0] // workers)
-    pad = np.repeat(X[-1:], size * workers - X.shape[0], axis=0)
-    return list(np.concatenate([X, pad]).reshape(workers, size, X.shape[1]))
+    """The rows of X (numpy) in at most `workers` groups of one size, ceil(P / size) of
+    them for P rows and size = ceil(P / workers), the last padded with X's last row: one
+    compiled program serves every group, and no group is padding alone."""
+    P = X.shape[0]
+    size = -(-P // workers)
+    count = -(-P // size)
+    pad = np.repeat(X[-1:], size * count - P, axis=0)
+    return list(np.concatenate([X, pad]).reshape(count, size, X.shape[1]))
 
 
 def _unflatten(theta, flat):
@@ -235,15 +309,69 @@ def _forward(problem, theta, key, flat, workers):
     return outs[0][0], g, all(bool(o[1]) for o in outs)
 
 
+def _fd_points(flat, h):
+    """The central-difference points: x, then x + h e_i, then x - h e_i (rows)."""
+    steps = h * np.eye(flat.size, dtype=flat.dtype)
+    return np.concatenate([flat[None], flat[None] + steps, flat[None] - steps])
+
+
 def _finite_differences(problem, theta, key, flat, workers, h):
     P = flat.size
-    steps = h * np.eye(P, dtype=flat.dtype)
-    points = np.concatenate([flat[None], flat[None] + steps, flat[None] - steps])
+    points = _fd_points(flat, h)
     groups = _groups(points, min(workers, len(points)))
     outs = list(thread_map(lambda X: _costs(problem, theta, X, key), groups, workers))
     cs = np.concatenate([np.asarray(o[0]) for o in outs])[: len(points)]
     ok = bool(np.all(np.concatenate([np.asarray(o[1]) for o in outs])[: len(points)]))
     return cs[0], (cs[1 : 1 + P] - cs[1 + P :]) / (2 * h), ok
+
+
+@programs.kept("residual_tangents", outputs=4)
+@eqx.filter_jit
+def _residual_tangents(problem: _Problem, theta, key, V):
+    """(cost, residuals, ok, V @ Jᵀ) in forward mode: the residuals' tangent along each row
+    of V, through one solve."""
+    flat, unravel = ravel_pytree(theta)
+
+    def one(v):
+        run = lambda x: problem.residuals(unravel(x), key, diffrax.ForwardMode())  # noqa: E731
+        (c, r, ok), (_, dr, _) = jax.jvp(run, (flat,), (v,))
+        return c, r, ok, dr
+
+    return jax.vmap(one, out_axes=(None, None, None, 0))(V)
+
+
+@programs.kept("residual_points", outputs=3)
+@eqx.filter_jit
+def _residual_points(problem: _Problem, theta, X, key):
+    """(costs, residuals, oks) at the parameters in the rows of X, vmapped."""
+    _, unravel = ravel_pytree(theta)
+    adjoint = diffrax.RecursiveCheckpointAdjoint()
+    return jax.vmap(lambda x: problem.residuals(unravel(x), key, adjoint))(X)
+
+
+def _forward_residuals(problem, theta, key, flat, workers):
+    P = flat.size
+    groups = _groups(np.eye(P, dtype=flat.dtype), min(workers, P))
+    outs = list(thread_map(lambda V: _residual_tangents(problem, theta, key, V), groups, workers))
+    jac = np.concatenate([np.asarray(o[3]) for o in outs])[:P].T
+    return outs[0][0], np.asarray(outs[0][1]), jac, all(bool(o[2]) for o in outs)
+
+
+def _fd_residuals(problem, theta, key, flat, workers, h):
+    P = flat.size
+    points = _fd_points(flat, h)
+    groups = _groups(points, min(workers, len(points)))
+    outs = list(thread_map(lambda X: _residual_points(problem, theta, X, key), groups, workers))
+    n = len(points)
+    cs, rs, oks = (np.concatenate([np.asarray(o[i]) for o in outs])[:n] for i in range(3))
+    jac = (rs[1 : 1 + P] - rs[1 + P :]).T / (2 * h)
+    return cs[0], rs[0], jac, bool(np.all(oks))
+
+
+def has_residuals(cost) -> bool:
+    """Whether `cost` is a sum of squares that shows its residuals: a method
+    `cost.residuals(trajectory, reference)` giving r with cost = r·r (`TrackingCost`)."""
+    return callable(getattr(cost, "residuals", None))
 
 
 class Objective:
@@ -272,8 +400,9 @@ class Objective:
     controller), `controller(params)`, `value(params, key)`, `value_and_grad(params, key)`
     (exact for the autodiff modes; raise `RuntimeError` if a solve fails or a value is
     non-finite), and `evaluate(params, key) -> (cost, grad, ok)` and
-    `evaluate_value(params, key) -> (cost, ok)` that report instead of raising.
-    Gradients are with respect to the unbounded params.
+    `evaluate_value(params, key) -> (cost, ok)` that report instead of raising; for a
+    cost with residuals (`TrackingCost`), `evaluate_residuals(params, key) -> (cost,
+    residuals, jacobian, ok)`. Gradients are with respect to the unbounded params.
     """
 
     def __init__(
@@ -305,6 +434,10 @@ class Objective:
         conditions = Conditions() if conditions is None else conditions
         if not isinstance(conditions, Conditions):
             raise ValueError(f"{where}: conditions must be a gdsmc.Conditions, got {conditions!r}")
+        check_closed_loop(
+            where, plant, controller, reference, t1, model=model, disturbance=disturbance,
+            **simulate_kwargs,
+        )  # fmt: skip
         conditions.check(plant, reference.q0)
         check_noise_or_disturbance(where, conditions.noise_level, disturbance)
         self.workers = default_workers() if workers is None else check_workers(where, workers)
@@ -375,6 +508,36 @@ class Objective:
         c, g = float(c), np.asarray(g)
         ok = bool(ok) and np.isfinite(c) and bool(np.all(np.isfinite(g)))
         return c, _unflatten(params, g), ok
+
+    def evaluate_residuals(self, params, key: PRNGKeyArray | None = None):
+        """(cost, r, ∂r/∂params, ok) for a cost that is a sum of squares showing its
+        residuals (`has_residuals`: `TrackingCost`), else a `ValueError` naming the cost.
+
+        r (numpy, (R,)) has r·r = cost to rounding; with a batch, each condition's
+        residuals divided by sqrt(batch), stacked (R = batch × one run's), so r·r is the
+        mean cost. The Jacobian (numpy, (R, P)) is with respect to the unbounded params
+        flattened in `jax.flatten_util.ravel_pytree` order (paths sorted), and 2 Jᵀr is
+        the gradient. For the exact modes ("forward", "reverse") it is computed in forward
+        mode, P tangents in the forward gradient's `workers` groups (R ≫ P: forward mode's
+        shape, at the forward gradient's cost); for "fd" by central differences of r with
+        step `fd_step`. ok is False when a solve failed or a value is not finite.
+        """
+        p = self._problem
+        if not has_residuals(p.cost):
+            raise ValueError(
+                f"Objective: cost must show its residuals (a method cost.residuals(traj, "
+                f"reference), as gdsmc.TrackingCost has) for evaluate_residuals, got a "
+                f"{type(p.cost).__name__}"
+            )
+        key = jax.random.key(0) if key is None else key
+        flat = np.concatenate([np.ravel(np.asarray(leaf)) for leaf in jax.tree.leaves(params)])
+        if p.mode == "fd":
+            c, r, jac, ok = _fd_residuals(p, params, key, flat, self.workers, self.fd_step)
+        else:
+            c, r, jac, ok = _forward_residuals(p, params, key, flat, self.workers)
+        c = float(c)
+        ok = bool(ok) and np.isfinite(c) and bool(np.all(np.isfinite(r)))
+        return c, r, jac, ok and bool(np.all(np.isfinite(jac)))
 
     def value_and_grad(self, params, key: PRNGKeyArray | None = None):
         """(J, ∂J/∂params); a `RuntimeError` if a solve failed or a value is not finite."""

@@ -65,6 +65,7 @@ class _Held(eqx.Module):
 
     F: Array | None = None  # the control, sampled at the step's start (zero-order hold)
     dx: object = None  # the controller state's rate, sampled with it (forward Euler)
+    e: Array | None = None  # z's rate, the error, sampled with it (a digital integral)
     d: Array | None = None  # a sampled (piecewise-constant) disturbance: its step's sample
     n: Array | None = None  # a sampled measurement noise: its step's sample
 
@@ -82,16 +83,16 @@ def _held_noise(loop, t0, t1) -> _Held:
     mid = 0.5 * (t0 + t1)
     d = loop.disturbance(mid) if _sampled(loop.disturbance) else None
     n = loop.measurement(mid) if _sampled(loop.measurement) else None
-    return _Held(None, None, d, n)
+    return _Held(None, None, None, d, n)
 
 
 def _held(loop, t0, y0, noise: _Held, hold: bool) -> _Held:
-    """What a `FixedStep` step holds: the sampled `noise`, and with `hold` the control and
-    the controller state's rate sampled at the step's start t0."""
+    """What a `FixedStep` step holds: the sampled `noise`, and with `hold` the control, the
+    controller state's rate and the error (z's rate) sampled at the step's start t0."""
     if not hold:
         return noise
-    F, *_, dx = loop.law(t0, y0, noise.n)
-    return _Held(F, dx, noise.d, noise.n)
+    F, _, _, e, dx = loop.law(t0, y0, noise.n)
+    return _Held(F, dx, e, noise.d, noise.n)
 
 
 class _Holds(eqx.Module):
@@ -189,14 +190,49 @@ def _fixed_solver(fixed, substeps: int = 1) -> diffrax.AbstractSolver:
     return (_FixedRKC if rkc else _FixedRK4)(*method, hold=fixed.hold)
 
 
+def _fixed_max_steps(fixed, substeps: int, t1: float) -> int:
+    """The diffrax steps a `FixedStep` solve over [0, t1] takes (one more for rounding)."""
+    return int(np.ceil(t1 / (fixed.dt * substeps))) + 1
+
+
+_warned_checkpoints: set = set()
+
+
+def _fixed_adjoint(adjoint, steps: int):
+    """`adjoint` for a `FixedStep` solve of `steps` diffrax steps: a
+    `RecursiveCheckpointAdjoint` stores a checkpoint per step, whatever its `checkpoints`.
+
+    diffrax 0.7's binomial checkpointing (any `checkpoints` below the number of steps)
+    gives wrong reverse-mode gradients when the save times fall on the ends of
+    constant-size steps, as every `FixedStep` save does (a pure-diffrax repro:
+    benchmarks/README.md, "Upstream issues"); a checkpoint per step is exact. A smaller
+    value is raised with a `UserWarning` (once per value and step count)."""
+    if not isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint):
+        return adjoint
+    given = adjoint.checkpoints
+    if given is not None and given < steps and (given, steps) not in _warned_checkpoints:
+        _warned_checkpoints.add((given, steps))
+        warnings.warn(
+            f"FixedStep: RecursiveCheckpointAdjoint(checkpoints={given}) raised to "
+            f"checkpoints={steps}, one per step of this solve: diffrax's binomial "
+            "checkpointing gives wrong reverse-mode gradients when the save times fall on "
+            "the ends of constant-size steps (2.3% off in a 50-step pure-diffrax repro, "
+            "benchmarks/README.md); a checkpoint per step is exact",
+            UserWarning,
+            stacklevel=3,
+        )
+    return diffrax.RecursiveCheckpointAdjoint(checkpoints=steps)
+
+
 class FixedStep(eqx.Module):
     """Fixed-step classical RK4 with step `dt` (seconds), like Simulink's ode4, with the
     controller sampled at each step and its output held over the step (a digital
     controller at 1/dt Hz, zero-order hold).
 
-    The controller's own state (super-twisting's v, an adaptive gain) is updated as a
-    digital controller does: its rate is sampled with the control and held over the
-    step, i.e. forward Euler at dt.
+    The controller's own state (super-twisting's v, an adaptive gain) and the integral z
+    of the error are updated as a digital controller does: their rates are sampled with
+    the control and held over the step, i.e. forward Euler at dt (a digital PID's
+    z_{k+1} = z_k + dt e_k).
 
     This is what the discontinuous "sign" law needs: adaptive steps cannot resolve
     chattering, and evaluating sgn(S) inside the RK4 stages lets opposite-signed stages
@@ -227,6 +263,12 @@ class FixedStep(eqx.Module):
     are checked at group ends, and `stats` counts steps of `dt`. The default `ts`, every
     step, leaves every step on its own, and so does `group=False`.
 
+    Reverse mode (`diffrax.RecursiveCheckpointAdjoint`, `simulate`'s default) stores a
+    checkpoint at every diffrax step (every group), whatever `checkpoints` it is given:
+    diffrax's binomial checkpointing, which a smaller `checkpoints` selects, gives wrong
+    gradients when the save times fall on the ends of constant-size steps, as they do
+    here. A smaller value is raised to one per step, with a `UserWarning`.
+
     `method`: the fixed-step method, default `RK4()`; `gdsmc.RKC(stages, damping)` is a
     stabilised explicit method whose stable step grows like the square of its stages
     (`gdsmc.rkc`): on the noisy step test, 0.2 ms with 4 stages gave the headline
@@ -251,11 +293,17 @@ class FixedStep(eqx.Module):
 class Trajectory(eqx.Module):
     """A closed-loop run on the saved grid `ts` (T,).
 
-    `q`, `qd`, `z` (T, n) the state (z = ∫ e dt); `controller_state` the controller's own
-    state (its `init_state` pytree, each leaf with a leading T axis; `()` for a stateless
-    law); `F` (T, m) actuator inputs, `u` (T, n) generalized
-    forces, `S` (T, n) sliding surface, `e` (T, n) = q - q_d: the law evaluated at the
-    saved states. `ok`: the solve succeeded and every saved value is finite;
+    `q`, `qd`, `z` (T, n) the state; `controller_state` the controller's own state (its
+    `init_state` pytree, each leaf with a leading T axis; `()` for a stateless law);
+    `e` (T, n) = q - q_d, the true tracking error, what the metrics and the cost measure.
+
+    What the controller saw, the law evaluated at the saved states from the measured
+    q + n(t) (with `measurement` noise n; the true q without): `F` (T, m) actuator inputs,
+    `u` (T, n) generalized forces, `S` (T, n) the sliding surface, and `e_measured` (T, n)
+    = q + n - q_d, the error it measured (equal to `e` without measurement noise). z is
+    the controller's integral of it, z = ∫ e_measured dt.
+
+    `ok`: the solve succeeded and every saved value is finite;
     `admissible`: False when the run was stopped because the plant left its `admissible`
     set (always True for a plant without one); `result` the diffrax result; `stats` the
     solver's step counts.
@@ -269,6 +317,7 @@ class Trajectory(eqx.Module):
     u: Float[Array, "T n"]
     S: Float[Array, "T n"]
     e: Float[Array, "T n"]
+    e_measured: Float[Array, "T n"]
     ok: Bool[Array, ""]
     admissible: Bool[Array, ""]
     result: diffrax.RESULTS
@@ -318,7 +367,7 @@ class ClosedLoop(eqx.Module):
         held = args if isinstance(args, _Held) else _Held()  # FixedStep's held values
         F, _, _, e, dx = self.law(t, y, held.n)
         if held.F is not None:
-            F, dx = held.F, held.dx
+            F, dx, e = held.F, held.dx, held.e
         Q = matvec(self.plant.input_matrix(q), F)
         if self.disturbance is not None:
             Q = Q + (self.disturbance(t) if held.d is None else held.d)
@@ -368,9 +417,13 @@ def _jump_ts(loop: ClosedLoop, t1: float) -> list[float]:
 
 
 def _outputs(loop: ClosedLoop, ts, ys):
-    """(F, u, S, e) on the saved grid: the law at every saved state."""
-    F, u, S, e, _ = jax.vmap(loop.law)(ts, ys)
-    return F, u, S, e
+    """(F, u, S, e, e_measured) on the saved grid: the law at every saved state, and the
+    true error q - q_d beside the measured one."""
+    F, u, S, e_measured, _ = jax.vmap(loop.law)(ts, ys)
+    if loop.measurement is None:
+        return F, u, S, e_measured, e_measured
+    q_d = jax.vmap(lambda t: loop.reference(t)[0])(ts)
+    return F, u, S, ys[0] - q_d, e_measured
 
 
 @eqx.filter_jit
@@ -378,13 +431,7 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint,
     if isinstance(solver, FixedStep):
         ode_solver, dt0, args = _fixed_solver(solver, substeps), solver.dt * substeps, loop
         controller = diffrax.ConstantStepSize()
-        max_steps = int(np.ceil(t1 / dt0)) + 1
-        if isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint) and adjoint.checkpoints is None:
-            # diffrax 0.7's default binomial checkpointing gives wrong reverse-mode gradients
-            # when the save times fall on the ends of constant-size steps (seen against
-            # forward mode and finite differences); a checkpoint per step is exact, and
-            # cheap at the 18 numbers a step stores.
-            adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=max_steps)
+        max_steps = _fixed_max_steps(solver, substeps, t1)
     else:
         ode_solver, dt0, args = solver, None, None
         # A PI step-size controller: on this stiff loop, where the step sits near the
@@ -413,7 +460,7 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint,
         throw=False,
     )
     q, qd, z, x = _unpack(sol.ys)
-    F, u, S, e = _outputs(loop, sol.ts, sol.ys)
+    F, u, S, e, e_measured = _outputs(loop, sol.ts, sol.ys)
     finite = jnp.all(
         jnp.stack([jnp.all(jnp.isfinite(a)) for a in (q, qd, z, F, *jax.tree.leaves(x))])
     )
@@ -424,7 +471,9 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint,
         k: sol.stats[k] * substeps
         for k in ("num_steps", "num_accepted_steps", "num_rejected_steps")
     }
-    return Trajectory(sol.ts, q, qd, z, F, u, S, e, ok, admissible, sol.result, stats, x)
+    return Trajectory(
+        sol.ts, q, qd, z, F, u, S, e, e_measured, ok, admissible, sol.result, stats, x
+    )
 
 
 def _trajectory_tree(x0):
@@ -432,7 +481,7 @@ def _trajectory_tree(x0):
     z = np.zeros(())
     stats = dict.fromkeys(("num_steps", "num_accepted_steps", "num_rejected_steps"), z)
     return jax.tree.structure(
-        Trajectory(z, z, z, z, z, z, z, z, z, z, diffrax.RESULTS.successful, stats, x0)
+        Trajectory(z, z, z, z, z, z, z, z, z, z, z, diffrax.RESULTS.successful, stats, x0)
     )
 
 
@@ -483,6 +532,180 @@ def check_precision(dtype, rtol, atol, scale=1.0) -> bool:
             stacklevel=3,
         )
     return reachable
+
+
+def check_closed_loop(
+    where: str,
+    plant: Plant,
+    controller: AbstractController,
+    reference: AbstractReference,
+    t1: float,
+    *,
+    model: Plant | None = None,
+    disturbance: eqx.Module | None = None,
+    measurement: eqx.Module | None = None,
+    q0: Float[Array, " n"] | None = None,
+    ts: Float[Array, " T"] | None = None,
+    solver: diffrax.AbstractSolver | FixedStep | None = None,
+    **options,
+) -> None:
+    """Refuse a closed loop that `simulate` cannot run, before anything is traced: a
+    `ValueError` that starts with `where`, the public entry point the user called
+    (`"simulate"`, `"sweep"`, `"Objective"`, `"tune"`), and names the argument.
+
+    Refused: t1 ≤ 0; a `ts` that is not a finite, strictly increasing 1-D grid in
+    [0, t1]; a `FixedStep` whose dt does not divide a sampled noise's `sample_time`; a
+    non-finite q0; and, by shapes only (`jax.eval_shape`: nothing is compiled), a q0,
+    reference, model, disturbance or measurement of another dimension than the plant's n
+    (the size of its mass matrix), an input matrix that is not n x n (every controller
+    solves B(q) F = u for the actuator inputs), and controller parameters that are
+    neither scalar nor one per coordinate (`controller.init_state(n)`).
+
+    **Arguments:** `where`, then `simulate`'s arguments (`options`: its other keywords,
+    not checked here). Tracers pass the value checks (their values are unknown at trace
+    time) and go through the shape checks.
+    """
+    if not is_traced(t1) and not float(t1) > 0:
+        raise ValueError(f"{where}: t1 must be > 0, got {t1}")
+    if ts is not None and not is_traced(ts):
+        _check_ts(where, ts, float(t1))
+    if isinstance(solver, FixedStep):
+        for name, signal in (("disturbance", disturbance), ("measurement", measurement)):
+            if _sampled(signal) and _step_counts(signal.sample_time, solver.dt) is None:
+                raise ValueError(
+                    f"{where}: FixedStep.dt={solver.dt} must divide the {name}'s "
+                    f"sample_time={signal.sample_time} (a step must not straddle a jump)"
+                )
+    q = reference.q0 if q0 is None else jnp.asarray(q0)
+    if not is_traced(q) and not np.all(np.isfinite(np.asarray(q))):
+        raise ValueError(f"{where}: q0 must be finite, got {np.asarray(q).tolist()}")
+    loop = (plant, controller, reference, model, disturbance, measurement, q, q0 is None)
+    key = _signature(loop)
+    if key is None or key not in _shapes_passed:
+        _check_loop_shapes(where, *loop)
+        if key is not None and len(_shapes_passed) < 1024:
+            _shapes_passed.add(key)
+
+
+# The abstract signatures (`_signature`) of the closed loops whose shapes passed: checked
+# once, since tracing the plant for its shapes costs a fast solve's run time (~20 ms on
+# the arm).
+_shapes_passed: set = set()
+
+
+def _signature(tree):
+    """A hashable key of what shapes depend on: `tree`'s structure (static fields
+    included), its arrays' shapes and dtypes and its other leaves' values; None where
+    something in it is unhashable."""
+    leaves, treedef = jax.tree.flatten(tree)
+    key = (treedef, tuple((x.shape, x.dtype) if eqx.is_array(x) else x for x in leaves))
+    try:
+        hash(key)
+    except TypeError:
+        return None
+    return key
+
+
+def _check_loop_shapes(
+    where, plant, controller, reference, model, disturbance, measurement, q, q0_is_reference
+) -> None:
+    """`check_closed_loop`'s shape checks (shapes only: nothing is compiled)."""
+    n = _plant_dimension(where, plant, q)
+    shapes = {"reference.q0": jnp.shape(reference.q0)}
+    if not q0_is_reference:
+        shapes["q0"] = q.shape
+    signals = {"disturbance": disturbance, "measurement": measurement}
+    _check_shapes(where, plant, n, reference, shapes, signals)
+    for role, p in (("plant", plant), ("model", model)):
+        if p is not None:
+            _check_input_matrix(where, role, p, n, q)
+    try:
+        controller.init_state(n)
+    except ValueError as err:
+        raise ValueError(f"{where}: {err} (the plant has n = {n} coordinates)") from None
+
+
+def _check_ts(where: str, ts, t1: float) -> None:
+    """Refuse a save grid that is not a finite, strictly increasing 1-D grid in [0, t1]
+    (a repeated time would divide the chattering index's and the cost's Ḟ by zero)."""
+    ts = np.asarray(ts, dtype=float)
+    if ts.ndim != 1 or ts.size == 0:
+        raise ValueError(f"{where}: ts must be a non-empty 1-D grid, got shape {ts.shape}")
+    if not (np.all(np.isfinite(ts)) and ts.min() >= 0 and ts.max() <= t1):
+        raise ValueError(
+            f"{where}: ts must be a finite grid inside [0, t1={t1}], got {ts.size} "
+            f"points in [{np.nanmin(ts)}, {np.nanmax(ts)}] "
+            f"({int(np.sum(~np.isfinite(ts)))} non-finite)"
+        )
+    steps = np.diff(ts)
+    if np.any(steps <= 0):
+        i = int(np.argmax(steps <= 0))
+        a, b = float(ts[i]), float(ts[i + 1])
+        what = f"repeats t={a!r}" if a == b else f"decreases from t={a!r} to t={b!r}"
+        raise ValueError(
+            f"{where}: ts must be strictly increasing, but it {what} (ts[{i}] and ts[{i + 1}])"
+        )
+
+
+def _shape(where: str, what: str, f, *args):
+    """The shapes of `f(*args)`, traced abstractly (nothing is compiled); a `ValueError`
+    naming `what` if it fails on these shapes."""
+    try:
+        return eqx.filter_eval_shape(f, *args)
+    except Exception as err:  # a user's plant or signal that cannot take these shapes
+        shapes = ", ".join(str(jnp.shape(a)) for a in args if eqx.is_array(a))
+        raise ValueError(f"{where}: {what} fails on inputs of shape {shapes}: {err}") from err
+
+
+def _plant_dimension(where: str, plant: Plant, q) -> int:
+    """The plant's n: the size of its (square) mass matrix at q."""
+    name = f"{type(plant).__name__}.mass_matrix(q)"
+    D = _shape(where, name, lambda p, q: p.mass_matrix(q), plant, q).shape
+    if len(D) != 2 or D[0] != D[1]:
+        raise ValueError(f"{where}: {name} must be a square (n, n) matrix, got shape {D}")
+    return D[0]
+
+
+def _check_shapes(where: str, plant: Plant, n: int, reference, shapes: dict, signals: dict):
+    """`shapes` (name -> shape), the reference's q_d, q̇_d, q̈_d and the values of the
+    `signals` (name -> d(t), n(t) or None) are each of shape (n,)."""
+    t = jnp.zeros(())
+    out = _shape(where, "reference(t)", lambda r, t: r(t), reference, t)
+    if not (isinstance(out, tuple) and len(out) == 3):
+        raise ValueError(f"{where}: reference(t) must return (q_d, q̇_d, q̈_d), got {out}")
+    names = ("q_d", "q̇_d", "q̈_d")
+    shapes = shapes | {f"reference(t)'s {k}": o.shape for k, o in zip(names, out, strict=True)}
+    for name, signal in signals.items():
+        if signal is not None:
+            shapes[f"{name}(t)"] = _shape(where, f"{name}(t)", lambda s, t: s(t), signal, t).shape
+    for name, shape in shapes.items():
+        if tuple(shape) != (n,):
+            raise ValueError(
+                f"{where}: {name} has shape {tuple(shape)}, but the plant "
+                f"({type(plant).__name__}) has n = {n} coordinates: it must have shape ({n},)"
+            )
+
+
+def _check_input_matrix(where: str, role: str, plant: Plant, n: int, q) -> None:
+    """The `role` ("plant" or "model") has n coordinates and an n x n input matrix."""
+    name = type(plant).__name__
+    if role == "model":
+        what = f"the model's {name}.mass_matrix(q)"
+        D = _shape(where, what, lambda p, q: p.mass_matrix(q), plant, q).shape
+        if D != (n, n):
+            raise ValueError(
+                f"{where}: the model ({name}) has a {D} mass matrix, the plant ({n}, {n}): "
+                "the model must have the plant's coordinates"
+            )
+    B = _shape(where, f"{name}.input_matrix(q)", lambda p, q: p.input_matrix(q), plant, q).shape
+    if B != (n, n):
+        raise ValueError(
+            f"{where}: the {role}'s input matrix {name}.input_matrix(q) has shape {B} for "
+            f"n = {n} coordinates: the sliding mode controller needs a square, invertible "
+            f"input matrix ({n}, {n}), one actuator input per coordinate (every controller "
+            "solves B(q) F = u for its actuator inputs F); an under-actuated plant is not "
+            "supported"
+        )
 
 
 def simulate(
@@ -539,8 +762,10 @@ def simulate(
 
     **Returns:** a `Trajectory`.
     """
-    if not is_traced(t1) and not float(t1) > 0:
-        raise ValueError(f"simulate: t1 must be > 0, got {t1}")
+    check_closed_loop(
+        "simulate", plant, controller, reference, t1, model=model, disturbance=disturbance,
+        measurement=measurement, q0=q0, ts=ts, solver=solver,
+    )  # fmt: skip
     t1 = float(t1)
     if solver is None:
         solver = default_solver(noisy=disturbance is not None or measurement is not None)
@@ -549,33 +774,11 @@ def simulate(
             int(round(t1 / solver.dt)) + 1 if isinstance(solver, FixedStep) else DEFAULT_SAVE_POINTS
         )
         ts = np.linspace(0.0, t1, num)
-    if not is_traced(ts):
-        ts_np = np.asarray(ts, dtype=float)
-        if ts_np.ndim != 1 or ts_np.size == 0:
-            raise ValueError(f"simulate: ts must be a non-empty 1-D grid, got shape {ts_np.shape}")
-        if not (np.all(np.isfinite(ts_np)) and ts_np.min() >= 0 and ts_np.max() <= t1):
-            raise ValueError(
-                f"simulate: ts must be a finite grid inside [0, t1={t1}], got {ts_np.size} "
-                f"points in [{np.nanmin(ts_np)}, {np.nanmax(ts_np)}] "
-                f"({int(np.sum(~np.isfinite(ts_np)))} non-finite)"
-            )
-        if np.any(np.diff(ts_np) < 0):
-            raise ValueError("simulate: ts must be non-decreasing")
-    if isinstance(solver, FixedStep):
-        for name, signal in (("disturbance", disturbance), ("measurement", measurement)):
-            if _sampled(signal) and _step_counts(signal.sample_time, solver.dt) is None:
-                raise ValueError(
-                    f"simulate: FixedStep.dt={solver.dt} must divide the {name}'s "
-                    f"sample_time={signal.sample_time} (a step must not straddle a jump)"
-                )
     q0 = reference.q0 if q0 is None else jnp.asarray(q0)
-    if not is_traced(q0) and not np.all(np.isfinite(np.asarray(q0))):
-        raise ValueError(f"simulate: q0 must be finite, got {np.asarray(q0).tolist()}")
     dtype = q0.dtype
     if not isinstance(solver, FixedStep) and not any(map(is_traced, (rtol, atol, q0))):
         check_precision(dtype, rtol, atol, float(np.max(np.abs(np.asarray(q0)), initial=1.0)))
     ts = jnp.asarray(ts, dtype=dtype)
-    # The controller's state at t = 0 (its shapes checked here, before any compilation).
     x0 = jax.tree.map(lambda a: jnp.asarray(a, dtype), controller.init_state(q0.shape[0]))
     y0 = _pack(q0, jnp.zeros_like(q0), jnp.zeros_like(q0), x0)
     loop = ClosedLoop(plant, controller, reference, model, disturbance, measurement)
@@ -583,6 +786,7 @@ def simulate(
     substeps = 1
     if isinstance(solver, FixedStep):
         substeps = _substeps(solver, ts, t1, (disturbance, measurement))
+        adjoint = _fixed_adjoint(adjoint, _fixed_max_steps(solver, substeps, t1))
     args = (loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint, substeps)
     traj = programs.call(_solve, args, lambda: _trajectory_tree(x0), "simulate")
     if throw:
@@ -644,6 +848,13 @@ def relative_noise(
     generalized force the controller applies in the undisturbed closed loop. It is added
     to the generalized forces at the plant input.
 
+    The RMS is the time RMS, sqrt((1/t1) ∫₀^t1 u_i² dt), by the trapezoid rule on a grid
+    of its own, whatever `ts` the caller saves on (a `ts` keyword is ignored here): uniform
+    with at most 0.5 ms spacing and at least 1001 points (on the arm's step test the
+    integral is then within 5e-5 of a 30001-point one, the solver's own interpolation
+    accuracy at rtol 1e-6; at 1001 points over 3 s it is 1.5e-3 off: u's boundary-layer
+    transient is a few ms long), or every step under `FixedStep`.
+
     **Arguments:** the closed loop as for `simulate` (extra keywords go to it), `level`
     (0.4 in the paper), `sample_time` (Ts, seconds), `key` (default `jax.random.key(0)`).
 
@@ -652,6 +863,12 @@ def relative_noise(
     if not is_traced(level) and not float(level) >= 0:
         raise ValueError(f"relative_noise: level must be >= 0, got {level}")
     key = jax.random.key(0) if key is None else key
-    traj = simulate(plant, controller, reference, t1, **simulate_kwargs)
-    rms = jnp.sqrt(jnp.mean(traj.u**2, axis=0))
+    kwargs = {k: v for k, v in simulate_kwargs.items() if k != "ts"}
+    ts = None  # FixedStep: every step
+    if not isinstance(kwargs.get("solver"), FixedStep):
+        ts = np.linspace(0.0, t1, max(DEFAULT_SAVE_POINTS, int(np.ceil(t1 / 5e-4)) + 1))
+    traj = simulate(plant, controller, reference, t1, ts=ts, **kwargs)
+    u2 = traj.u**2
+    integral = jnp.sum(0.5 * (u2[1:] + u2[:-1]) * jnp.diff(traj.ts)[:, None], axis=0)
+    rms = jnp.sqrt(integral / t1)
     return noise_for_std(level * rms, sample_time, key)

@@ -147,7 +147,7 @@ class PIDSurface(AbstractSurface):
     """S = ė + λe + (λ/2)² z, ż = e (PAPER.md eq 35); a = q̈_d - λė - (λ/2)² e.
 
     Its state z = ∫ e dt, z(0) = 0, is the one the closed loop integrates for every
-    controller.
+    controller (under `FixedStep`, held, as a digital PID does: z_{k+1} = z_k + dt e_k).
 
     **Arguments:** `lam`: λ > 0 (1/s), scalar or per coordinate.
     """

@@ -39,6 +39,7 @@ from .cost import TrackingCost
 from .dynamics import Plant
 from .parallel import check_workers, default_workers, thread_map
 from .references import AbstractReference
+from .simulate import check_closed_loop
 
 DEFAULT_METRICS = metrics_lib.HEADLINE_KEYS
 DEFAULT_CHUNK = 128
@@ -50,8 +51,10 @@ class SweepResult:
     """Per-sample metrics of a sweep.
 
     - `metrics`: dict of (n,) arrays (`cost` and the `summary` keys asked for); NaN where a
-      sample failed.
-    - `ok`: (n,) bool, the sample's solve succeeded and every value is finite.
+      sample failed, and where an ok sample never reached a metric of
+      `gdsmc.metrics.UNREACHED_KEYS` (never settled).
+    - `ok`: (n,) bool, the sample's solve succeeded and every value is finite (or not
+      reached, for those metrics).
     - `keys`: (n,) the per-sample PRNG keys (`fold_in(key, i)`).
     """
 
@@ -65,27 +68,48 @@ class SweepResult:
 
     def summary(self) -> dict:
         """Per metric: mean, std, p5, p50, p95 over the ok samples (failed samples are
-        excluded, never averaged in as NaN), with the counts of ok and failed samples."""
+        excluded, never averaged in as NaN), `count` (the ok samples) and `reached` (the
+        fraction of them with a value), with the counts of ok and failed samples.
+
+        A metric an ok sample never reaches (NaN: `settling_time` of a run that has not
+        settled by t1, `reaching_time`; `gdsmc.metrics.UNREACHED_KEYS`) counts as +inf,
+        later than t1: it ranks above every reached value in the percentiles, the mean is
+        then inf and the std NaN. So 2 settled samples of 10 give p50 = inf and reached =
+        0.2, not the statistics of the 2. No ok sample: every statistic NaN, reached NaN.
+        """
         out = {}
         for name, values in self.metrics.items():
-            v = np.asarray(values)[self.ok]
-            v = v[np.isfinite(v)]
-            if v.size == 0:
-                stats = dict.fromkeys(("mean", "std", "p5", "p50", "p95"), float("nan"))
-            else:
-                p5, p50, p95 = np.percentile(v, [5, 50, 95])
-                stats = {
-                    "mean": float(v.mean()),
-                    "std": float(v.std()),
-                    "p5": float(p5),
-                    "p50": float(p50),
-                    "p95": float(p95),
-                }
-            stats["count"] = int(v.size)
-            out[name] = stats
+            v = np.asarray(values, dtype=float)[self.ok]
+            out[name] = _statistics(np.where(np.isfinite(v), v, np.inf))
         out["n_ok"] = int(self.ok.sum())
         out["n_failed"] = self.n_failed
         return out
+
+
+def _statistics(v: np.ndarray) -> dict:
+    """`SweepResult.summary`'s statistics of one metric's ok values, +inf where not
+    reached."""
+    names = ("mean", "std", "p5", "p50", "p95")
+    if v.size == 0:
+        return {**dict.fromkeys(names, float("nan")), "count": 0, "reached": float("nan")}
+    finite = np.isfinite(v)
+    moments = (v.mean(), v.std()) if finite.all() else (np.inf, np.nan)
+    values = (*moments, *(_percentile(v, p) for p in (5, 50, 95)))
+    stats = {k: float(x) for k, x in zip(names, values, strict=True)}
+    return {**stats, "count": int(v.size), "reached": float(finite.mean())}
+
+
+def _percentile(v: np.ndarray, p: float) -> float:
+    """numpy's (linear) p-th percentile of `v`, where +inf ranks above every finite value
+    (numpy's own interpolation next to an inf gives NaN: inf - inf, 0 × inf)."""
+    if np.isfinite(v).all():
+        return float(np.percentile(v, p))
+    s = np.sort(v)
+    x = p / 100 * (s.size - 1)
+    lo, hi = int(np.floor(x)), int(np.ceil(x))
+    if np.isinf(s[hi]):
+        return float("inf")
+    return float(s[lo] + (s[hi] - s[lo]) * (x - lo))
 
 
 class _Sampler(eqx.Module):
@@ -116,8 +140,10 @@ class _Sampler(eqx.Module):
         m = metrics_lib.summary(traj, self.reference)
         out = {name: m[name] for name in self.names}
         out["cost"] = self.cost(traj, self.reference)
+        # a metric not reached (NaN) on a good run is a value, not a failure
+        unreached = metrics_lib.UNREACHED_KEYS
         ok = traj.ok & jnp.all(
-            jnp.stack([jnp.isfinite(v) | (name == "settling_time") for name, v in out.items()])
+            jnp.stack([jnp.isfinite(v) | (name in unreached) for name, v in out.items()])
         )
         return {name: jnp.where(ok, v, jnp.nan) for name, v in out.items()}, ok
 
@@ -184,9 +210,10 @@ def sweep(
     - `chunk`: samples per compiled batch (default 128, or fewer so that every worker
       gets one; rounded up to a multiple of the device count): memory is O(chunk), not
       O(n). A later sweep of the same structure (another controller of the same laws
-      and shapes, another key or noise level of the same kind, the same chunk) reuses
-      the compiled chunk program through JAX's own caches rather than compiling it
-      again.
+      and shapes, another key, another noise level or uncertainty, the same chunk)
+      reuses the compiled chunk program through JAX's own caches rather than compiling
+      it again: the levels are array leaves of `Conditions`; only noise or none, and a
+      perturbed plant or not, select the program.
     - `metrics`: the `gdsmc.metrics.summary` keys kept (default rms_error, overshoot_pct,
       settling_time, control_rms, chattering, iae, control_peak); `cost` is always kept.
     - `devices`: the devices to shard over (default all of `jax.devices()`).
@@ -209,6 +236,7 @@ def sweep(
     if int(n) < 1:
         raise ValueError(f"sweep: n must be >= 1, got {n}")
     conditions = as_conditions("sweep", conditions, uncertainty, noise_level, noise_sample_time)
+    check_closed_loop("sweep", plant, controller, reference, t1, model=model, **simulate_kwargs)
     conditions.check(plant, reference.q0)
     if chunk is not None and int(chunk) < 1:
         raise ValueError(f"sweep: chunk must be >= 1, got {chunk}")

@@ -2,10 +2,12 @@
 
 The paper iterates x_{n+1} = x_n - γ ∇F(x_n) (eq 51-53) with an estimated gradient. Here
 ∇F is exact: `gdsmc.Objective` differentiates the diffrax solve of the closed loop
-(forward or reverse mode). `tune` is a loop over public pieces a user can call alone:
-`Objective` (the cost and its gradient, over `gdsmc.Conditions`), a step rule
-(`gdsmc.ArmijoDescent`, the default, or any optax optimizer; `gdsmc.descent`), and
-checkpoints (`gdsmc.checkpoint`).
+(forward or reverse mode), and for a cost that is a sum of squares (`TrackingCost`) gives
+the residuals' Jacobian at the same cost, what Gauss–Newton needs. `tune` is a loop over
+public pieces a user can call alone: `Objective` (the cost and its derivatives, over
+`gdsmc.Conditions`), a step rule (`gdsmc.descent`: `gdsmc.LevenbergMarquardt`, the
+default, `gdsmc.LBFGS`, `gdsmc.ArmijoDescent`, `gdsmc.ScheduledAdam` or any optax
+optimizer), and checkpoints (`gdsmc.checkpoint`).
 
 Parametrisation: the tuned parameters are optimised unbounded (log of a positive gain,
 logit inside a declared interval: `gdsmc.objective`), and the step rule sees J / J(x_0), so
@@ -15,6 +17,8 @@ step sizes are dimensionless and do not depend on the cost's units.
 from __future__ import annotations
 
 import dataclasses
+import inspect
+import math
 import os
 import time
 import warnings
@@ -28,18 +32,21 @@ from jaxtyping import PRNGKeyArray
 
 from . import checkpoint as ckpt
 from .conditions import Conditions, as_conditions
-from .descent import step_rule
+from .descent import Local, step_rule
 from .dynamics import Plant
 from .objective import (
     _TRACES,
     DEFAULT_COST,
     DEFAULT_FD_STEP,
     Objective,
+    _unflatten,
+    check_tunable,
     get_path,
     interval,
     to_unbounded,
 )
 from .references import AbstractReference
+from .simulate import check_closed_loop, simulate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +85,8 @@ class _State:
     best_c: float
     best_theta: dict
     history: dict
+    r: np.ndarray | None = None  # the residuals and their Jacobian, for a rule that needs them
+    jac: np.ndarray | None = None
 
 
 def tune(
@@ -118,11 +127,15 @@ def tune(
       `tunable`, `gradient`, `batch`, `fd_step`, `workers` and extra keywords (for
       `simulate`): the objective, as for `gdsmc.Objective`. The paper's protocol: the
       certain arm (`model=None`), no disturbance, `tunable=("lam", "K")`.
-    - `optimizer`: None (default) for `gdsmc.ArmijoDescent()`: plain gradient descent with
-      a backtracking (Armijo) line search, whose step grows after each accepted step; or
-      any optax optimizer, whose update is halved after a rejected trial. With resampled
-      conditions the line search compares costs on iteration k's batch (forward solves
-      only) and takes the accepted step's gradient on batch k + 1.
+    - `optimizer`: the step rule (`gdsmc.descent`). None (default): for a cost that shows
+      its residuals (`TrackingCost`), `gdsmc.LevenbergMarquardt()` on the residuals'
+      Jacobian; for other costs `gdsmc.LBFGS()` (a Levenberg–Marquardt rule given for
+      one is a `ValueError`). Or `gdsmc.ArmijoDescent()` (gradient descent with a
+      backtracking line search, the paper's iteration), `gdsmc.ScheduledAdam()`, any
+      optax optimizer (its update halved after a rejected trial), or another
+      `gdsmc.AbstractStepRule`. With resampled conditions a rule that compares costs
+      compares them on iteration k's batch and takes the accepted step's derivatives on
+      batch k + 1 (each rule's docstring says how).
     - `steps`: iterations (accepted steps).
     - `bounds`: optional `{path: (low, high)}` box bounds on the parameters' values.
     - Robust tuning: `conditions` (a `gdsmc.Conditions`), or its shorthands `uncertainty`,
@@ -135,7 +148,12 @@ def tune(
       then tuning stops and returns the best controller so far.
     - `checkpoint`, `checkpoint_every`, `resume`: write the tuning state to `checkpoint`
       every `checkpoint_every` iterations and at the end (atomically; `gdsmc.checkpoint`);
-      with `resume=True` continue from it (a missing file starts afresh).
+      with `resume=True` continue from it (a missing file starts afresh). A checkpoint
+      records its problem: the plant, model, controller (all but the tuned values),
+      reference, t1, cost, disturbance, conditions, key, batch, resample, gradient mode,
+      solver, save grid and other `simulate` keywords; resuming a checkpoint of another
+      problem is a `ValueError` naming the file and the first of these that differs. The
+      step rule's settings and `bounds` are not part of the problem.
     - `progress`: show a progress bar; `callback(iteration, cost, controller)` after each
       accepted step.
 
@@ -143,7 +161,12 @@ def tune(
     """
     _check_loop(steps, max_retries, checkpoint_every)
     conditions = as_conditions("tune", conditions, uncertainty, noise_level, noise_sample_time)
-    rule = step_rule(optimizer)
+    check_closed_loop(
+        "tune", plant, controller, reference, t1, model=model, disturbance=disturbance,
+        **simulate_kwargs,
+    )  # fmt: skip
+    rule = step_rule(optimizer, cost)
+    tunable = check_tunable("tune", controller, tunable)
     log_bounds = _log_bounds(bounds, controller, tunable)
     traces_before = _TRACES[0]
     obj = Objective(
@@ -157,21 +180,24 @@ def tune(
     def key_at(it):
         return jax.random.fold_in(key, it if resample else 0)
 
-    state = _load(checkpoint, obj, rule) if (resume and checkpoint is not None) else None
+    problem = None if checkpoint is None else _problem(obj, conditions, key, resample)
+    state = _load(checkpoint, obj, rule, problem) if (resume and checkpoint is not None) else None
     state = _start(obj, rule, key_at(0)) if state is None else state
     t_start, t_offset = time.perf_counter(), state.history["time"][-1]
     message = f"completed {steps} iterations"
     bar = _progress(range(state.iteration, steps), progress)
     for it in bar:
         # A step rule that compares costs needs the trial on the iteration's own batch: with
-        # resampled conditions the trials are costs alone (forward solves) on batch k, and
-        # the accepted step's gradient is taken on batch k + 1.
+        # resampled conditions the trials are costs alone (forward solves) on batch k, or
+        # with their derivatives for a rule that asks for them, and the accepted step's
+        # derivatives are taken on batch k + 1.
         split = rule.compares_costs and not same_batch
+        value_only = split and not rule.trial_derivatives
         step = _step(
-            obj, rule, state, key_at(it if split else it + 1), log_bounds, max_retries, split
+            obj, rule, state, key_at(it if split else it + 1), log_bounds, max_retries, value_only
         )
         if split:
-            step = _reevaluate(obj, step, key_at(it + 1))
+            step = _reevaluate(obj, rule, step, key_at(it + 1))
         if isinstance(step, str):
             message = f"stopped at iteration {it}: {step}; returning the best controller so far"
             if "failed" in step:
@@ -183,7 +209,7 @@ def tune(
         if callback is not None:
             callback(state.iteration, state.c, obj.controller(state.theta))
         if checkpoint is not None and (state.iteration % checkpoint_every == 0 or it + 1 == steps):
-            _save(checkpoint, obj, rule, state)
+            _save(checkpoint, obj, rule, state, problem)
     return TuneResult(
         controller=obj.controller(state.theta),
         best=obj.controller(state.best_theta),
@@ -204,14 +230,20 @@ def _check_loop(steps, max_retries, checkpoint_every):
 
 
 def _log_bounds(bounds, controller, tunable):
-    """The box bounds in the unbounded parametrisation, checked before any compilation."""
+    """The box bounds in the unbounded parametrisation, checked before any compilation:
+    inside the parameter's open domain ((0, inf) for a positive one, else its module's
+    declared interval), low < high."""
     out = {}
     for path, (lo, hi) in (bounds or {}).items():
-        if isinstance(tunable, str) or path not in tuple(tunable):
+        if path not in tunable:
             raise ValueError(f"tune: bounds names {path!r}, which is not tunable {tunable}")
-        if not (0 < lo < hi):
-            raise ValueError(f"tune: bounds[{path!r}] must be 0 < low < high, got {(lo, hi)}")
         b = interval(controller, path)
+        d_lo, d_hi = (0.0, np.inf) if b is None else b
+        if not (d_lo < lo < hi < d_hi):
+            raise ValueError(
+                f"tune: bounds[{path!r}] must be {d_lo:g} < low < high < {d_hi:g}, inside "
+                f"the open interval ({d_lo:g}, {d_hi:g}) of {path!r}, got {(lo, hi)}"
+            )
         out[path] = tuple(float(to_unbounded(np.float64(v), b)) for v in (lo, hi))
     return out
 
@@ -226,44 +258,75 @@ def _norm(g, j0):
     return float(np.linalg.norm(np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)])) / j0)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Point:
+    """An evaluation: the cost, its gradient (None by cost alone), the residuals and their
+    Jacobian (for a rule that needs them), ok."""
+
+    c: float
+    g: dict | None
+    r: np.ndarray | None
+    jac: np.ndarray | None
+    ok: bool
+
+
+def _evaluate(obj, rule, theta, key, value_only=False) -> _Point:
+    """What `rule` needs at `theta` on `key`'s batch (the cost alone if `value_only`)."""
+    if value_only:
+        c, ok = obj.evaluate_value(theta, key)
+        return _Point(c, None, None, None, ok)
+    if rule.needs == "residuals":
+        c, r, jac, ok = obj.evaluate_residuals(theta, key)
+        return _Point(c, _unflatten(theta, 2 * (jac.T @ r)), r, jac, ok)
+    c, g, ok = obj.evaluate(theta, key)
+    return _Point(c, g, None, None, ok)
+
+
+def _local(theta, point, inv_j0) -> Local:
+    """The point as the step rule sees it: normalised by J0."""
+    g = None if point.g is None else {p: np.asarray(v) * inv_j0 for p, v in point.g.items()}
+    root = math.sqrt(inv_j0)
+    r = None if point.r is None else point.r * root
+    jac = None if point.jac is None else point.jac * root
+    return Local(theta, point.c * inv_j0, g, r, jac)
+
+
 def _start(obj, rule, key) -> _State:
     theta = obj.params
-    c, g, ok = obj.evaluate(theta, key)
-    if not ok:
+    point = _evaluate(obj, rule, theta, key)
+    if not point.ok:
         raise RuntimeError(
             "tune: the closed loop at the initial gains failed or gave a "
             "non-finite cost/gradient; start from gains that simulate"
         )
+    c, g = point.c, point.g
     history = {"cost": [c], "grad_norm": [_norm(g, c)], "step_scale": [1.0], "time": [0.0]}
     history.update({p: [v] for p, v in _values(obj, theta).items()})
     theta = {p: np.asarray(v) for p, v in theta.items()}
-    return _State(theta, rule.init(theta), c, g, 0, c, c, theta, history)
+    return _State(theta, rule.init(theta), c, g, 0, c, c, theta, history, point.r, point.jac)
 
 
 @dataclasses.dataclass(frozen=True)
 class _Step:
     theta: dict
     rule_state: object
-    c: float
-    g: dict
+    point: _Point
     scale: float
 
 
 def _step(obj, rule, state, key, log_bounds, max_retries, value_only=False):
-    """The accepted trial (its gradient None if `value_only`), or a string saying why
+    """The accepted trial (by its cost alone if `value_only`), or a string saying why
     none was."""
     inv_j0 = 1.0 / state.j0
-    g = {p: np.asarray(v) * inv_j0 for p, v in state.g.items()}  # ∇(J/J0)
+    here = _local(state.theta, _Point(state.c, state.g, state.r, state.jac, True), inv_j0)
     scale, failed = 1.0, 0
     for _ in range(max_retries + 1):
-        cand, rule_state = rule.propose(state.theta, state.rule_state, g, scale, log_bounds)
-        if value_only:
-            (c, ok), g_new = obj.evaluate_value(cand, key), None
-        else:
-            c, g_new, ok = obj.evaluate(cand, key)
-        if ok and rule.accepts(state.c * inv_j0, c * inv_j0, state.theta, cand, g):
-            return _Step(cand, rule.accepted(rule_state, scale), c, g_new, scale)
-        failed += not ok
+        cand, rule_state = rule.propose(state.rule_state, here, scale, log_bounds)
+        point = _evaluate(obj, rule, cand, key, value_only)
+        trial = _local(cand, point, inv_j0)
+        if point.ok and rule.accepts(here, trial):
+            return _Step(cand, rule.accepted(rule_state, scale, here, trial), point, scale)
+        failed += not point.ok
         scale *= 0.5
     tries = f"{max_retries + 1} tries, down to step scale {2 * scale:g}"
     if failed == max_retries + 1:
@@ -271,28 +334,30 @@ def _step(obj, rule, state, key, log_bounds, max_retries, value_only=False):
     return f"{tries}, none lowered the cost enough (a minimum to the step rule's resolution)"
 
 
-def _reevaluate(obj, step, key):
-    """The accepted trial's cost and gradient on the next iteration's batch."""
+def _reevaluate(obj, rule, step, key):
+    """The accepted trial's cost and derivatives on the next iteration's batch."""
     if isinstance(step, str):
         return step
-    c, g, ok = obj.evaluate(step.theta, key)
-    if not ok:
+    point = _evaluate(obj, rule, step.theta, key)
+    if not point.ok:
         return "the next batch failed at the accepted step: its solve failed or was non-finite"
-    return dataclasses.replace(step, c=c, g=g)
+    return dataclasses.replace(step, point=point)
 
 
 def _record(obj, state, step, elapsed):
-    state.theta, state.rule_state, state.c, state.g = step.theta, step.rule_state, step.c, step.g
+    p = step.point
+    state.theta, state.rule_state, state.c, state.g = step.theta, step.rule_state, p.c, p.g
+    state.r, state.jac = p.r, p.jac
     state.iteration += 1
-    if step.c < state.best_c:
-        state.best_c, state.best_theta = step.c, step.theta
+    if p.c < state.best_c:
+        state.best_c, state.best_theta = p.c, step.theta
     h = state.history
-    h["cost"].append(step.c)
-    h["grad_norm"].append(_norm(step.g, state.j0))
+    h["cost"].append(p.c)
+    h["grad_norm"].append(_norm(p.g, state.j0))
     h["step_scale"].append(step.scale)
     h["time"].append(elapsed)
-    for p, v in _values(obj, step.theta).items():
-        h[p].append(v)
+    for path, v in _values(obj, step.theta).items():
+        h[path].append(v)
 
 
 def _progress(iterable, enabled):
@@ -303,8 +368,64 @@ def _progress(iterable, enabled):
     return tqdm(iterable, desc="tune", unit="it")
 
 
-def _save(path, obj, rule, state):
+# simulate's keyword defaults: a keyword passed at its default is the same problem as one
+# left out.
+_SIMULATE_DEFAULTS = {
+    name: p.default
+    for name, p in inspect.signature(simulate).parameters.items()
+    if p.kind is p.KEYWORD_ONLY and name not in ("model", "disturbance")
+}
+# The problem's fields recorded as values (so a mismatch can show both); the others as
+# hashes (`gdsmc.checkpoint.fingerprint`).
+_PLAIN = ("t1", "batch", "resample", "gradient")
+
+
+def _problem(obj, conditions, key, resample) -> dict:
+    """The problem a checkpoint belongs to, field by field in the order a mismatch is
+    reported: everything J and its gradient depend on except the tuned values (the
+    checkpoint holds those). `conditions` as the user gave them (calibration follows)."""
+    p = obj._problem
+    kwargs = {**_SIMULATE_DEFAULTS, **p.simulate_kwargs}
+    untuned = eqx.tree_at(
+        lambda c: [get_path(c, q) for q in p.tunable], p.controller, ["tuned"] * len(p.tunable)
+    )
+    gradient = f"fd (step {obj.fd_step!r})" if p.mode == "fd" else p.mode
+    fields = {
+        "plant": p.plant,
+        "model": p.model,
+        "controller": untuned,
+        "reference": p.reference,
+        "t1": p.t1,
+        "cost": p.cost,
+        "disturbance": p.disturbance,
+        "conditions": conditions,
+        "key": key,
+        "batch": p.batch,
+        "resample": bool(resample),
+        "gradient": gradient,
+        "solver": kwargs.pop("solver"),
+        "ts": kwargs.pop("ts"),
+        "simulate": kwargs,
+    }
+    return {k: v if k in _PLAIN else ckpt.fingerprint(v) for k, v in fields.items()}
+
+
+def _mismatch(saved, problem) -> str | None:
+    """Why the checkpoint's problem `saved` is not this run's `problem` (the first field
+    that differs), or None."""
+    if not isinstance(saved, dict):
+        return "it records no problem (written by an older gdsmc); start it afresh"
+    for name, value in problem.items():
+        if saved.get(name) != value:
+            if name in _PLAIN:
+                return f"its {name!r} is {saved.get(name)!r}, this run's {value!r}"
+            return f"its {name!r} differs from this run's"
+    return None
+
+
+def _save(path, obj, rule, state, problem):
     header = {
+        "problem": problem,
         "tunable": list(obj.tunable),
         "shapes": {p: list(np.shape(v)) for p, v in state.theta.items()},
         "iteration": state.iteration,
@@ -313,15 +434,18 @@ def _save(path, obj, rule, state):
         "best_c": state.best_c,
         "rule": type(rule).__name__,
         "rule_state": rule.state_to_json(state.rule_state),
+        "residuals": None if state.r is None else int(state.r.size),
         "history": state.history,
     }
     arrays = {"theta": state.theta, "g": state.g, "best": state.best_theta}
     if header["rule_state"] is None:
         arrays["rule_state"] = state.rule_state
+    if state.r is not None:
+        arrays.update(r=state.r, jac=state.jac)
     ckpt.save(path, header, arrays)
 
 
-def _load(path, obj, rule):
+def _load(path, obj, rule, problem):
     """The state in `path` (None if there is none); a `ValueError` naming the file when it
     belongs to another problem."""
     if not os.path.exists(path):
@@ -333,6 +457,8 @@ def _load(path, obj, rule):
         problems.append(f"it tunes {header.get('tunable')}, this run {list(obj.tunable)}")
     if header.get("shapes") != {p: list(np.shape(v)) for p, v in theta.items()}:
         problems.append(f"its parameter shapes {header.get('shapes')} differ")
+    if (why := _mismatch(header.get("problem"), problem)) is not None:
+        problems.append(why)
     if header.get("rule") != type(rule).__name__:
         problems.append(f"it was written by {header.get('rule')}, this run uses {type(rule)}")
     if problems:
@@ -341,6 +467,9 @@ def _load(path, obj, rule):
     rule_state = rule.state_from_json(header["rule_state"], theta)
     if header["rule_state"] is None:
         like["rule_state"] = rule_state
+    if (R := header.get("residuals")) is not None:
+        size = sum(np.size(v) for v in theta.values())
+        like.update(r=np.zeros(R), jac=np.zeros((R, size)))
     header, arrays = ckpt.load(path, like)
     h = header["history"]
     for p in obj.tunable:
@@ -355,4 +484,6 @@ def _load(path, obj, rule):
         float(header["best_c"]),
         arrays["best"],
         h,
+        arrays.get("r"),
+        arrays.get("jac"),
     )

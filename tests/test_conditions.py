@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from scipy.integrate import solve_ivp
 
 import gdsmc
 
@@ -112,10 +113,31 @@ def test_noise_needs_calibration_then_differs_per_sample():
         cal.draw(CARTS, jax.random.key(0), 0, disturbance=d0)
 
 
+def test_levels_are_array_leaves_and_only_kinds_are_static():
+    """Conditions that differ only in their uncertainty or noise level have one pytree
+    structure (hence one program: tests/test_sweep.py counts the compilations), the levels
+    leaves; noise or none and perturbed or not stay static. Bad levels are still refused
+    at construction, and a traced uncertainty counts as perturbing."""
+    structure = jax.tree.structure
+    assert structure(gdsmc.Conditions(0.1, 0.2)) == structure(gdsmc.Conditions(0.3, 0.6))
+    assert structure(gdsmc.Conditions(0.1, 0.2)) != structure(gdsmc.Conditions(0.0, 0.2))
+    assert structure(gdsmc.Conditions(0.1, 0.2)) != structure(gdsmc.Conditions(0.1, None))
+    leaves = jax.tree.leaves(gdsmc.Conditions(0.3, 0.6, noise_std=jnp.array([0.1, 0.2])))
+    np.testing.assert_array_equal(leaves[0], 0.3)
+    np.testing.assert_array_equal(leaves[1], 0.6)
+    assert gdsmc.Conditions(0.2).perturbs_plant and not gdsmc.Conditions(0.0).perturbs_plant
+    assert gdsmc.Conditions(sampler=sampler).perturbs_plant
+    assert jax.jit(lambda u: gdsmc.Conditions(uncertainty=u).perturbs_plant)(0.0)
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [
         (dict(uncertainty=1.0), r"Conditions.uncertainty must be in \[0, 1\), got 1.0"),
+        (dict(uncertainty=jnp.array([0.1, 0.2])), r"Conditions.uncertainty must be in \[0, 1\)"),
+        (dict(uncertainty=True), r"Conditions.uncertainty must be in \[0, 1\), got True"),
+        (dict(noise_level=jnp.array(-1.0)), "Conditions.noise_level must be None or >= 0"),
+        (dict(noise_level="0.4"), "Conditions.noise_level must be None or >= 0, got '0.4'"),
         (dict(uncertainty=-0.1), r"Conditions.uncertainty must be in \[0, 1\), got -0.1"),
         (dict(noise_level=-0.5), "Conditions.noise_level must be None or >= 0, got -0.5"),
         (dict(noise_level=float("nan")), "Conditions.noise_level must be None or >= 0, got nan"),
@@ -194,6 +216,35 @@ def test_objective_refuses_a_non_positive_gain():
         gdsmc.Objective(CARTS, zero_k, REF, T1)
 
 
+# --- the noise calibration, whatever the save grid ------------------------------------------
+
+
+def test_calibration_is_the_time_rms_of_u_whatever_the_save_grid():
+    """noise std = 0.4 × sqrt((1/t1) ∫ u² dt) over [0, t1], however unevenly the caller
+    saves: with 40 points in [0, 0.05) and 12 in [0.05, 0.6], a mean over the saved
+    samples weighted the first 50 ms 37 times as much as the rest (+37% and +66% here).
+    The truth: the carts' loop written out by hand, ∫ u² dt as an extra state, integrated
+    by scipy (DOP853, rtol 1e-12)."""
+    t1 = 0.6
+    ts = np.concatenate([np.linspace(0.0, 0.05, 40, endpoint=False), np.linspace(0.05, t1, 12)])
+    m, k, c, k3 = (np.asarray(x) for x in (CARTS.m, CARTS.k, CARTS.c, CARTS.k3))
+    lam, K, phi, qf = 4.0, np.array([2.0, 2.0]), 0.05, np.asarray(REF.qf)
+
+    def rhs(t, y):  # the certain case: u = D(-λ q̇) + bias - K tanh(S/φ), S = q̇ + λ(q - qf)
+        q, qd = y[:2], y[2:4]
+        bias = c * qd + k * q + k3 * q**3
+        u = m * (-lam * qd) + bias - K * np.tanh((qd + lam * (q - qf)) / phi)
+        return np.concatenate([qd, (u - bias) / m, u**2])
+
+    sol = solve_ivp(rhs, (0.0, t1), np.zeros(6), "DOP853", rtol=1e-12, atol=1e-14)
+    truth = 0.4 * np.sqrt(sol.y[4:, -1] / t1)
+    cal = gdsmc.Conditions(noise_level=0.4).calibrated(CARTS, CTRL, REF, t1, ts=ts)
+    noise = gdsmc.relative_noise(CARTS, CTRL, REF, t1, level=0.4, ts=ts)
+    print(f"calibrated {np.asarray(cal.noise_std)}, scipy {truth}")
+    np.testing.assert_allclose(cal.noise_std, truth, rtol=1e-5)
+    np.testing.assert_allclose(noise.std, truth, rtol=1e-5)
+
+
 # --- sweeps and robust tuning on the user's plant -------------------------------------------
 
 
@@ -227,7 +278,8 @@ ROBUST_CONDITIONS = gdsmc.Conditions(uncertainty=0.3, noise_level=0.4)
 
 @pytest.fixture(scope="module")
 def resampled():
-    return gdsmc.tune(CARTS, CTRL, REF, T1, conditions=ROBUST_CONDITIONS, **ROBUST)
+    rule = gdsmc.ArmijoDescent()  # its gradient program is the fixed-sample run's
+    return gdsmc.tune(CARTS, CTRL, REF, T1, conditions=ROBUST_CONDITIONS, optimizer=rule, **ROBUST)
 
 
 def test_user_plant_robust_tunes(resampled):
@@ -235,7 +287,7 @@ def test_user_plant_robust_tunes(resampled):
     iterate moves, and iteration k's batch is exactly `sweep(n=batch, key=fold_in(key,
     k))`'s samples at iteration k's gains, with the noise calibrated once at the initial
     gains: checked at the start (k = 0) and after the first accepted step (k = 1: the
-    default Armijo rule compares its trial on batch 0, then evaluates batch 1). With
+    Armijo rule compares its trial on batch 0, then evaluates batch 1). With
     `test_user_plant_sweeps` (a sweep's sample is the drawn plant under the nominal model,
     run by hand) this pins tune's controller model to the nominal plant. (One condition
     model: tune and sweep draw through the same `Conditions.draw`, whose `sampler` path

@@ -179,6 +179,32 @@ def test_baselines_refuse_bad_values(cls, kwargs, match):
         cls(**kwargs)
 
 
+@pytest.mark.parametrize(
+    "ctrl, match",
+    [
+        (
+            ComputedTorqueController(kp=np.ones((2, 2)), kd=5.0),
+            r"ComputedTorqueController\.kp must be a scalar or one value per coordinate "
+            r"\(shape \(2,\)\), got shape \(2, 2\)",
+        ),
+        (
+            LinearPID(kp=1.0, ki=[1.0, 2.0, 3.0], kd=1.0),
+            r"LinearPID\.ki must be a scalar or one value per coordinate \(shape \(2,\)\), "
+            r"got shape \(3,\)",
+        ),
+    ],
+    ids=["computed-torque-kp-2x2", "linear-pid-ki-of-3"],
+)
+def test_baselines_refuse_gains_of_another_dimension(ctrl, match):
+    """Like the SMC, the baselines' `init_state(n)` (what `simulate` calls before tracing)
+    refuses a gain that is neither scalar nor one per coordinate, naming it and its shape;
+    scalar and per-coordinate gains pass."""
+    with pytest.raises(ValueError, match=match):
+        ctrl.init_state(2)
+    assert ComputedTorqueController(kp=[1.0, 2.0], kd=5.0).init_state(2) == ()
+    assert LinearPID(kp=1.0, ki=[1.0, 2.0], kd=1.0).init_state(2) == ()
+
+
 def test_traced_gains_skip_value_checks():
     """Inside jit the values are unknown: construction must not raise, whatever they are."""
 

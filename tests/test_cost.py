@@ -26,7 +26,9 @@ AMPLITUDE = np.array([0.02, -0.03, 0.0, 0.2, -0.1, 0.0])
 REF = Step(Q0, Q0 + AMPLITUDE)
 
 
-def fake_trajectory(ts, e, F):
+def fake_trajectory(ts, e, F, e_measured=None):
+    """A trajectory with tracking error `e`, actuator inputs `F` and, as measured by the
+    controller, `e_measured` (default `e`: no measurement noise)."""
     ts = jnp.asarray(ts)
     zeros = jnp.zeros((ts.shape[0], N))
     return Trajectory(
@@ -38,6 +40,7 @@ def fake_trajectory(ts, e, F):
         u=zeros,
         S=zeros,
         e=jnp.asarray(e),
+        e_measured=jnp.asarray(e if e_measured is None else e_measured),
         ok=jnp.array(True),
         admissible=jnp.array(True),
         result=diffrax.RESULTS.successful,
@@ -108,6 +111,17 @@ def test_terms_match_numpy(ts):
     assert set(got) == {"error", "effort", "chatter"}
     for name in want:
         np.testing.assert_allclose(got[name], want[name], rtol=1e-12, err_msg=name)
+
+
+def test_the_tracking_term_is_the_true_error_not_the_measured_one():
+    """Under measurement noise the controller measures e + n (`e_measured`); the cost's
+    tracking term is the true error's, whatever was measured."""
+    _, e, F = random_trajectory(TS_NONUNIFORM, seed=3)
+    measured = e + np.random.default_rng(4).normal(size=e.shape) * 0.05
+    traj = fake_trajectory(TS_NONUNIFORM, e, F, e_measured=measured)
+    got = terms_jit(TrackingCost(), traj, REF)
+    want = numpy_terms(TS_NONUNIFORM, e, F, EXPECTED_SCALE)
+    np.testing.assert_allclose(got["error"], want["error"], rtol=1e-12)
 
 
 def test_custom_scale_matches_numpy():

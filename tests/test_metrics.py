@@ -1,4 +1,5 @@
-"""gdsmc.metrics against python-control's `step_info` and plain numpy."""
+"""gdsmc.metrics against python-control's `step_info` and plain numpy, and its
+reaching_time on closed loops whose reaching phase is known (analytic, scipy)."""
 
 import math
 import types
@@ -11,7 +12,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
 
+from gdsmc import SlidingModeController, SmoothStep, Step, simulate
 from gdsmc.metrics import STEP_INFO_KEYS, SUMMARY_KEYS, step_info, summary
 
 # One grid and one channel count throughout, so each jitted function compiles once.
@@ -291,7 +295,8 @@ def smc_metrics(ts, e, S, F):
     power = (F**2).sum(1)
     effort = sum(0.5 * (power[k] + power[k + 1]) * (ts[k + 1] - ts[k]) for k in range(T - 1))
     S_norm = [math.sqrt(sum(x * x for x in row)) for row in S]
-    reached = [t for t, s in zip(ts, S_norm, strict=True) if s <= 0.01 * max(S_norm)]
+    peak = S_norm.index(max(S_norm))  # the search starts at the peak
+    reached = [ts[k] for k in range(peak, T) if S_norm[k] <= 0.01 * S_norm[peak]]
     t_late = ts[0] + 0.9 * (ts[-1] - ts[0])
     late = [np.linalg.norm(row) for t, row in zip(ts, e, strict=True) if t >= t_late]
     return {
@@ -311,6 +316,107 @@ def test_reaching_time_is_nan_when_the_surface_never_gets_there():
     got = summary(traj, ref)
     assert np.isnan(got["reaching_time"])
     np.testing.assert_allclose(got["chattering_index"], 2 * 0.5 / 1.0, rtol=1e-14)
+
+
+# --- reaching_time on closed loops whose reaching phase is known -----------------------------
+
+
+class Cart(eqx.Module):
+    """m q̈ + c q̇ = F: one cart, the simplest plant with a reaching phase."""
+
+    m: jax.Array
+    c: jax.Array
+
+    def mass_matrix(self, q):
+        return jnp.diag(self.m)
+
+    def bias(self, q, qd):
+        return self.c * qd
+
+    def input_matrix(self, q):
+        return jnp.eye(q.shape[0], dtype=q.dtype)
+
+
+LAM, K, PHI = 5.0, 2.0, 0.05  # S = ė + λe, r = -K tanh(S/φ)
+CART = Cart(jnp.array([1.0]), jnp.array([0.0]))
+CART_CTRL = SlidingModeController(lam=LAM, K=K, phi=PHI)
+T1_CART, DQ = 0.6, 0.1
+TS_CART = np.linspace(0.0, T1_CART, 601)  # 1 ms
+LATE_STEP = Step(jnp.zeros(1), jnp.array([DQ]), t0=0.1)
+DURATION = 0.2
+SMOOTH = SmoothStep(jnp.zeros(1), jnp.array([DQ]), duration=DURATION)
+
+
+def smooth_run(c):
+    """The SmoothStep on a cart with damping c that the controller's model (CART) lacks."""
+    plant = Cart(jnp.array([1.0]), jnp.array([c]))
+    return simulate(plant, CART_CTRL, SMOOTH, T1_CART, ts=TS_CART, model=CART, throw=False)
+
+
+def test_reaching_time_after_a_late_step_is_the_analytic_one():
+    """A step at t0 = 0.1 s on a cart at rest: S = 0 until t0 (where the old rule stopped:
+    0.0), then S(t0) = -λ Δq and, the model exact, Ṡ = -(K/m) tanh(S/φ), so
+    sinh(|S|/φ) = sinh(λΔq/φ) exp(-(K/(mφ))(t - t0)): ‖S‖ is down to 1% of its peak at
+    t0 + (mφ/K) ln(sinh(λΔq/φ) / sinh(0.01 λΔq/φ)) = 0.3902 s. The metric is the first
+    saved t from then on."""
+    traj = simulate(CART, CART_CTRL, LATE_STEP, T1_CART, ts=TS_CART)
+    S0 = LAM * DQ
+    t_true = 0.1 + (1.0 * PHI / K) * np.log(np.sinh(S0 / PHI) / np.sinh(0.01 * S0 / PHI))
+    got = float(summary(traj, LATE_STEP)["reaching_time"])
+    print(f"reaching time {got} s, analytic {t_true:.6f} s")
+    assert t_true <= got < t_true + TS_CART[1]
+
+
+def test_reaching_time_of_a_smooth_step_against_scipy():
+    """A quintic SmoothStep (S starts at 0 and grows with the move) on a cart whose damping
+    c q̇ the controller's model lacks: S rises to its peak during the move and decays
+    after it, one-signed. The truth is the same loop written out by hand and integrated
+    by scipy (DOP853, rtol 1e-12), |S| = 1% of its peak found by root finding after
+    the peak: the metric is the first saved t from then on."""
+    c, dur = 2.0, DURATION
+    traj = smooth_run(c)
+    assert bool(traj.ok)
+
+    def desired(t):
+        tau = np.clip(t / dur, 0.0, 1.0)
+        return (
+            DQ * tau**3 * (10 - 15 * tau + 6 * tau**2),
+            DQ * 30 * tau**2 * (1 - tau) ** 2 / dur,
+            DQ * 60 * tau * (1 - tau) * (1 - 2 * tau) / dur**2,
+        )
+
+    def surface(t, q, qd):
+        q_d, qd_d, _ = desired(t)
+        return (qd - qd_d) + LAM * (q - q_d)
+
+    def rhs(t, y):
+        q, qd = y
+        _, qd_d, qdd_d = desired(t)
+        u = 1.0 * (qdd_d - LAM * (qd - qd_d)) - K * np.tanh(surface(t, q, qd) / PHI)
+        return [qd, (u - c * qd) / 1.0]
+
+    sol = solve_ivp(
+        rhs, (0, T1_CART), [0.0, 0.0], "DOP853", rtol=1e-12, atol=1e-14, dense_output=True
+    )
+    fine = np.linspace(0.0, T1_CART, 600_001)
+    S = surface(fine, *sol.sol(fine))
+    assert np.all(S[1:] < 0)  # one-signed: no zero crossing for a rule to mistake
+    peak = np.argmax(np.abs(S))
+    j = peak + np.argmax(np.abs(S[peak:]) <= 0.01 * np.abs(S[peak]))
+    level = 0.01 * np.abs(S[peak])
+    t_true = brentq(lambda t: abs(surface(t, *sol.sol(t))) - level, fine[j - 1], fine[j])
+    got = float(summary(traj, SMOOTH)["reaching_time"])
+    print(f"reaching time {got} s, scipy {t_true:.6f} s (peak at {fine[peak]:.4f} s)")
+    assert 0.2 < t_true <= got < t_true + TS_CART[1]
+
+
+def test_reaching_time_of_a_failed_run_is_nan():
+    """The smooth step's run with a negative damping c = -300 the model lacks diverges; the
+    solve saves inf past the stop, so max ‖S‖ is inf (the old rule then found its 1% at
+    the first sample: 0.0). A failed run has no reaching time."""
+    traj = smooth_run(-300.0)
+    assert not bool(traj.ok)
+    assert np.isnan(float(summary(traj, SMOOTH)["reaching_time"]))
 
 
 @pytest.mark.parametrize(

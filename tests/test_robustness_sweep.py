@@ -64,6 +64,20 @@ def test_summary_is_numpy_statistics_of_the_saved_samples(run):
                     compared += 1
                 else:  # no ok sample: no statistic may pretend otherwise
                     assert np.isnan(s[metric]["mean"]), (name, level, metric)
+            # An ok sample that has not settled by t1 counts, as not reached: ranked above
+            # every settled one (numpy's percentile with a sentinel there; the JSON has
+            # null for inf), with the fraction reached beside it.
+            settle = arrays[f"{name}/{level}/settling_time"][ok]
+            st = s["settling_time"]
+            assert st["count"] == settle.size
+            if settle.size:
+                assert st["reached"] == np.mean(np.isfinite(settle))
+                for p in (5, 50, 95):
+                    x = np.percentile(np.where(np.isnan(settle), 1e300, settle), p)
+                    if x > 1e299:
+                        assert st[f"p{p}"] is None, (name, level, p)
+                    else:
+                        np.testing.assert_allclose(st[f"p{p}"], x, rtol=1e-14, err_msg=name)
             r = s["rms_error"]
             row = f"| {robustness_sweep.LABELS[name]} | {level} | {s['n_failed']} / 3 | "
             assert row + f"{r['p50']:.3g} [{r['p5']:.3g}, {r['p95']:.3g}]" in table

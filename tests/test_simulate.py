@@ -21,7 +21,10 @@ values of `ts` are array data and recompile nothing:
 - `FixedStep(1e-3)` (RK4, control held over each step) with "sign" and with "tanh",
   t1 = 0.5 s;
 - the default solver with band-limited noise, t1 = 0.1 s, and its jit+vmap batch;
-- Tsit5 with max_steps = 50 (the failure test).
+- Tsit5 with max_steps = 50 (the failure test);
+- a unit double integrator (two coordinates) under FixedStep, where the sampled-data loop
+  is written by hand exactly, and under measurement noise; and loops that are refused
+  before anything is traced.
 
 The gradients of the closed loop are checked in tests/test_gradients.py (λ, K; reverse and
 forward mode, Rodas5P and Tsit5, against finite differences) and tests/test_smc_family.py
@@ -653,11 +656,16 @@ def test_noise_refuses_bad_values(kwargs, match):
 
 
 def test_relative_noise_is_level_times_rms_of_u(noise, pd_run):
-    """std_i = 0.4 × RMS_t(u_i) of the undisturbed run (the same run as `pd_run`)."""
+    """std_i = 0.4 × RMS_t(u_i) of the undisturbed run (the same run as `pd_run`): the
+    time RMS, here by the trapezoid rule on pd_run's 10 ms grid (relative_noise integrates
+    on its own 0.5 ms grid; tests/test_conditions.py checks it against scipy)."""
     u = _np(pd_run.u)
-    rms = np.sqrt(np.mean(u**2, axis=0))
-    np.testing.assert_allclose(_np(noise.std), 0.4 * rms, rtol=1e-10)
-    np.testing.assert_allclose(_np(noise.power), (0.4 * rms) ** 2 * SAMPLE_TIME, rtol=1e-10)
+    rms = np.sqrt(np.trapezoid(u**2, _np(pd_run.ts), axis=0) / T1)
+    print(
+        f"10 ms grid against relative_noise: {np.max(np.abs(0.4 * rms / _np(noise.std) - 1)):.1e}"
+    )
+    np.testing.assert_allclose(_np(noise.std), 0.4 * rms, rtol=1e-3)
+    np.testing.assert_allclose(_np(noise.power), _np(noise.std) ** 2 * SAMPLE_TIME, rtol=1e-14)
     assert noise.sample_time == SAMPLE_TIME and noise.n == 6
     # u really is D(q)(-λė) + bias - K tanh(S/φ) at the saved states: B F = u.
     B = _np(jax.vmap(ARM.input_matrix)(pd_run.q))
@@ -786,3 +794,200 @@ def test_jit_and_vmap_over_noise_keys(noise, noisy_run):
     loud = eqx.tree_at(lambda d: d.power, batch, batch.power.at[2].multiply(1e12))
     with pytest.raises(RuntimeError, match=r"closed-loop solve failed"):
         jax.block_until_ready(batched(loud))
+
+
+# --- 8. the unit double integrator: held integral, reverse mode, measurement, refusals ------------
+
+
+class DoubleIntegrator(eqx.Module):
+    """q̈ = B F, D = I, no bias, n = q's size: under a held input the exact step is analytic.
+    `inputs` < n makes B = the first `inputs` columns of I (an under-actuated plant)."""
+
+    inputs: int | None = eqx.field(static=True, default=None)
+
+    def mass_matrix(self, q):
+        return jnp.eye(q.shape[0], dtype=q.dtype)
+
+    def bias(self, q, qd):
+        return jnp.zeros_like(q)
+
+    def input_matrix(self, q):
+        return jnp.eye(q.shape[0], self.inputs or q.shape[0], dtype=q.dtype)
+
+
+UNIT = DoubleIntegrator()
+QF_UNIT = np.array([0.3, -0.2])
+REF_UNIT = gdsmc.Step(jnp.zeros(2), jnp.asarray(QF_UNIT))
+DT_UNIT, T1_UNIT = 0.01, 0.5
+LAM_UNIT, K_UNIT, PHI_UNIT = np.array([4.0, 6.0]), np.array([2.0, 1.0]), 0.5
+KP, KI, KD = np.array([20.0, 30.0]), np.array([10.0, 5.0]), np.array([6.0, 8.0])
+
+
+def _digital_loop(law, steps, save_every):
+    """The digital controller on the unit double integrator, by hand: at each sample the
+    error e_k = q_k - q_f and u_k = law(e_k, q̇_k, z_k); u_k held over the step, where the
+    plant's motion is exact (q̈ = u_k constant); the integral updated at the sample rate,
+    z_{k+1} = z_k + dt e_k. Returns (q, q̇, z, u) at every `save_every`-th sample."""
+    q, v, z = np.zeros(2), np.zeros(2), np.zeros(2)
+    out = []
+    for k in range(steps + 1):
+        e = q - QF_UNIT
+        u = law(e, v, z)
+        if k % save_every == 0:
+            out.append((q, v, z, u))
+        q, v, z = q + DT_UNIT * v + DT_UNIT**2 / 2 * u, v + DT_UNIT * u, z + DT_UNIT * e
+    return [np.array(x) for x in zip(*out, strict=True)]
+
+
+def _pid_smc(e, v, z):
+    """PID-SMC on a unit mass: u = -λ q̇ - (λ/2)² e - K tanh(S/φ), S = q̇ + λ e + (λ/2)² z."""
+    S = v + LAM_UNIT * e + (LAM_UNIT / 2) ** 2 * z
+    return -LAM_UNIT * v - (LAM_UNIT / 2) ** 2 * e - K_UNIT * np.tanh(S / PHI_UNIT)
+
+
+def _linear_pid(e, v, z):
+    return -(KP * e + KI * z + KD * v)
+
+
+@pytest.mark.parametrize(
+    "law, group",
+    [("pid-smc", True), ("linear-pid", False)],
+    ids=["pid-smc-grouped", "linear-pid-every-step"],
+)
+def test_fixed_step_holds_the_integral_like_a_digital_pid(law, group):
+    """Under FixedStep(hold=True) the integral z of the error is a digital controller's too:
+    its rate e is sampled at the step's start and held, z_{k+1} = z_k + dt e_k, like the
+    control. The run equals the hand-written sampled-data loop to rounding (RK4 is exact
+    for the constant-acceleration steps of a double integrator), in grouped steps (saves
+    every 5 steps) and one by one."""
+    ctrl = (
+        gdsmc.SlidingModeController(lam=LAM_UNIT, K=K_UNIT, phi=PHI_UNIT, surface="pid")
+        if law == "pid-smc"
+        else gdsmc.LinearPID(kp=KP, ki=KI, kd=KD)
+    )
+    steps = int(round(T1_UNIT / DT_UNIT))
+    ts = np.linspace(0.0, T1_UNIT, steps // 5 + 1)
+    fixed = gdsmc.FixedStep(DT_UNIT, group=group)
+    traj = gdsmc.simulate(UNIT, ctrl, REF_UNIT, T1_UNIT, ts=ts, solver=fixed)
+    q, qd, z, u = _digital_loop(_pid_smc if law == "pid-smc" else _linear_pid, steps, 5)
+    assert np.abs(z).max() > 0.01  # the integral matters: z's rate held or not differs by dt²
+    for name, got, want in (("q", traj.q, q), ("qd", traj.qd, qd), ("z", traj.z, z)):
+        np.testing.assert_allclose(_np(got), want, rtol=0, atol=1e-12, err_msg=name)
+    np.testing.assert_allclose(_np(traj.F), u, rtol=0, atol=1e-10, err_msg="F")
+
+
+def test_fixed_step_reverse_mode_is_exact_whatever_checkpoints_it_is_given():
+    """diffrax's binomial checkpointing (RecursiveCheckpointAdjoint(checkpoints=40) on a
+    51-step solve) gives a wrong gradient when the saves fall on the ends of constant
+    steps (here 3% off on this loop; benchmarks/README.md has a pure-diffrax repro). Under
+    FixedStep a smaller `checkpoints` is raised to one per step, with a warning, and
+    jax.grad equals forward mode: FixedStep(1e-3), saves every 10 steps (grouped)."""
+    ts = np.linspace(0.0, T1_UNIT, 51)
+    cost = gdsmc.TrackingCost()
+
+    def J(scale, adjoint):
+        ctrl = gdsmc.SlidingModeController(
+            lam=LAM_UNIT, K=jnp.asarray(K_UNIT) * scale, phi=PHI_UNIT, surface="pid"
+        )
+        traj = gdsmc.simulate(
+            UNIT, ctrl, REF_UNIT, T1_UNIT, ts=ts, solver=gdsmc.FixedStep(1e-3), adjoint=adjoint
+        )
+        return cost(traj, REF_UNIT)
+
+    forward = jax.jacfwd(lambda s: J(s, diffrax.ForwardMode()))(1.0)
+    with pytest.warns(UserWarning, match=r"checkpoints=40\) raised to checkpoints=51"):
+        reverse = jax.grad(lambda s: J(s, diffrax.RecursiveCheckpointAdjoint(checkpoints=40)))(1.0)
+    print(f"\ndJ/dK scale: forward {forward:.15g}, reverse (checkpoints=40) {reverse:.15g}")
+    np.testing.assert_allclose(reverse, forward, rtol=1e-9)
+
+
+def test_measurement_noise_is_not_reported_as_tracking_error():
+    """With measurement noise n(t) the tracking error, the metrics and the cost use the
+    true q; what the controller measured stays in `e_measured`. A plant that stays exactly
+    at q0 (at rest, the computed-torque law with k_p = 0 asks u = -k_d q̇ = 0) off a
+    constant target by `offset`: e = offset at every sample, rms_error = rms(offset),
+    TrackingCost's error term = Σ offset², while e_measured = offset + n(t)."""
+    offset = np.array([0.01, -0.02])
+    zero = jnp.zeros(2)
+    ref = gdsmc.Step(zero, zero)  # q_d = 0; amplitude 0, so the cost's error scale is 1
+    noise = gdsmc.BandLimitedWhiteNoise(jnp.full(2, 0.05**2 * 0.01), 0.01, jax.random.key(5), 2)
+    ts = np.linspace(0.0, 0.2, 41)
+    ctrl = gdsmc.ComputedTorqueController(kp=0.0, kd=1.0)
+    traj = gdsmc.simulate(UNIT, ctrl, ref, 0.2, q0=jnp.asarray(offset), ts=ts, measurement=noise)
+    assert bool(traj.ok)
+    np.testing.assert_array_equal(_np(traj.q), np.broadcast_to(offset, (ts.size, 2)))
+    np.testing.assert_array_equal(_np(traj.e), np.broadcast_to(offset, (ts.size, 2)))
+    n = _np(jax.vmap(noise)(jnp.asarray(ts)))
+    np.testing.assert_allclose(_np(traj.e_measured), offset + n, rtol=0, atol=1e-15)
+    assert np.sqrt(np.mean(n**2)) > 0.02  # the measured error is far from the true one
+    m = summary(traj, ref)
+    np.testing.assert_allclose(float(m["rms_error"]), np.sqrt(np.mean(offset**2)), rtol=1e-14)
+    terms = gdsmc.TrackingCost().terms(traj, ref)
+    np.testing.assert_allclose(float(terms["error"]), np.sum(offset**2), rtol=1e-12)
+
+
+def test_measured_error_is_the_error_without_measurement_noise(pd_run):
+    """Without measurement noise the controller measures the true q: e_measured = e."""
+    np.testing.assert_array_equal(_np(pd_run.e_measured), _np(pd_run.e))
+
+
+def _entry_point(where, plant, ctrl, ref, **kwargs):
+    """Call the public entry point `where` on the closed loop (nothing here may compile)."""
+    t1 = 0.5
+    if where == "simulate":
+        return gdsmc.simulate(plant, ctrl, ref, t1, **kwargs)
+    if where == "sweep":
+        return gdsmc.sweep(plant, ctrl, ref, t1, n=2, key=jax.random.key(0), **kwargs)
+    if where == "Objective":
+        return gdsmc.Objective(plant, ctrl, ref, t1, **kwargs)
+    return gdsmc.tune(plant, ctrl, ref, t1, steps=1, **kwargs)
+
+
+_UNIT_SMC = gdsmc.SlidingModeController(lam=4.0, K=1.0, phi=0.5)
+REFUSED = {
+    "reference-of-another-dimension": (
+        (ARM, smc(), gdsmc.Step(jnp.zeros(2), jnp.ones(2))),
+        {},
+        r"reference.q0 has shape \(2,\), but the plant \(ContinuumArm\) has n = 6 coordinates",
+    ),
+    "q0-of-another-dimension": (
+        (ARM, smc(), REF),
+        {"q0": jnp.zeros(3)},
+        r"q0 has shape \(3,\), but the plant \(ContinuumArm\) has n = 6 coordinates",
+    ),
+    "K-of-shape-2x2": (
+        (UNIT, gdsmc.SlidingModeController(lam=4.0, K=jnp.ones((2, 2)), phi=0.5), REF_UNIT),
+        {},
+        r"ConstantRate.K must be a scalar or one value per coordinate \(shape \(2,\)\), got "
+        r"shape \(2, 2\).*the plant has n = 2 coordinates",
+    ),
+    "under-actuated": (
+        (DoubleIntegrator(inputs=1), _UNIT_SMC, REF_UNIT),
+        {},
+        r"the plant's input matrix DoubleIntegrator.input_matrix\(q\) has shape \(2, 1\) for "
+        r"n = 2 coordinates: the "
+        r"sliding mode controller needs a square, invertible input matrix",
+    ),
+    "repeated-save-time": (
+        (UNIT, _UNIT_SMC, REF_UNIT),
+        {"ts": np.array([0.0, 0.1, 0.25, 0.25, 0.5])},
+        r"ts must be strictly increasing, but it repeats t=0.25 \(ts\[2\] and ts\[3\]\)",
+    ),
+}
+
+
+@pytest.mark.parametrize("where", ["simulate", "sweep", "Objective", "tune"])
+@pytest.mark.parametrize("case", list(REFUSED))
+def test_a_closed_loop_that_cannot_run_is_refused_by_the_entry_point(case, where, monkeypatch):
+    """A dimension mismatch, an under-actuated plant or a repeated save time: a ValueError
+    that starts with the public entry point the user called (not `simulate:` from inside
+    `sweep` or `tune`) and names the argument, its shape and the plant's n, raised before
+    any closed loop is traced (the solve is replaced by one that fails the test)."""
+
+    def traced(*args, **kwargs):
+        raise AssertionError("the closed-loop solve was traced")
+
+    monkeypatch.setattr(sys.modules["gdsmc.simulate"], "_solve", traced)
+    (plant, ctrl, ref), kwargs, match = REFUSED[case]
+    with pytest.raises(ValueError, match=rf"^{where}: {match}"):
+        _entry_point(where, plant, ctrl, ref, **kwargs)

@@ -1,5 +1,6 @@
 """gdsmc.sweep: per-sample determinism, chunking, devices, failure masking, statistics."""
 
+import functools
 import importlib
 import json
 import os
@@ -7,6 +8,7 @@ import pathlib
 import subprocess
 import sys
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -59,13 +61,17 @@ def chunks_at_once(monkeypatch):
     return seen
 
 
+# The noisy sweeps' one shape: 0.3 s, 31 saved points, chunks of 4.
+T1_NOISY = 0.3
+NOISY = dict(n=N, key=jax.random.key(SEED), chunk=4, ts=np.linspace(0.0, T1_NOISY, 31))
+
+
 def test_workers_change_nothing(chunks_at_once):
     """Noisy chunks (Tsit5: no LAPACK call, so they do run side by side) computed one
     after another give bit for bit what two at once gave, in the same order."""
-    ts = np.linspace(0.0, 0.3, 31)
-    kw = dict(n=N, key=jax.random.key(SEED), uncertainty=REL, noise_level=0.4, chunk=4, ts=ts)
-    two = gdsmc.sweep(ARM, CTRL, REF, 0.3, workers=2, **kw)
-    one = gdsmc.sweep(ARM, CTRL, REF, 0.3, workers=1, **kw)
+    kw = dict(uncertainty=REL, noise_level=0.4, **NOISY)
+    two = gdsmc.sweep(ARM, CTRL, REF, T1_NOISY, workers=2, **kw)
+    one = gdsmc.sweep(ARM, CTRL, REF, T1_NOISY, workers=1, **kw)
     assert chunks_at_once == [2, 1]
     np.testing.assert_array_equal(one.ok, two.ok)
     for name, values in two.metrics.items():
@@ -123,12 +129,58 @@ def test_a_failed_sample_really_diverges(result):
             np.testing.assert_allclose(result.metrics["rms_error"][i], m["rms_error"], rtol=1e-6)
 
 
-COMPILES = []
+COMPILES = []  # the name of every program compiled
 jax.monitoring.register_event_duration_secs_listener(
     lambda event, duration, **kw: (
-        COMPILES.append(event) if event == "/jax/core/compile/backend_compile_duration" else None
+        COMPILES.append(kw.get("fun_name", ""))
+        if event == "/jax/core/compile/backend_compile_duration"
+        else None
     )
 )
+
+
+def chunk_compiles(since: int) -> int:
+    """How many times a sweep's chunk program was compiled since `len(COMPILES)` was
+    `since`."""
+    return sum("_run_chunk" in name for name in COMPILES[since:])
+
+
+def perturbed_arm(key, rel):
+    """ARM.perturbed(key, rel): as a sampler (partial in rel), a program with rel a
+    compile-time constant, what every uncertainty level compiled before it was a leaf."""
+    return ARM.perturbed(key, rel)
+
+
+def test_noise_levels_and_uncertainties_share_one_program():
+    """Sweeps at three noise levels, the last at another uncertainty too (array leaves of
+    Conditions), run the program the first one compiled: no chunk program is compiled
+    after the first sweep. The last gives the numbers of its own per-level program, one
+    with the levels as compile-time constants (the uncertainty through a sampler, a
+    static field, so it compiles its own program), to 1e-12: the shared program does not
+    keep the first sweep's levels."""
+    levels = [(REL, 0.4), (REL, 0.2), (0.1, 0.6)]
+    compiled, shared = [], {}
+    for u, level in levels:
+        before = len(COMPILES)
+        res = gdsmc.sweep(ARM, CTRL, REF, T1_NOISY, uncertainty=u, noise_level=level, **NOISY)
+        compiled.append(chunk_compiles(before))
+        shared[u, level] = res
+    print(f"chunk programs compiled per sweep: {compiled}")
+    assert compiled[0] <= 1 and compiled[1:] == [0, 0]
+    u, level = levels[-1]
+    cond = gdsmc.Conditions(sampler=functools.partial(perturbed_arm, rel=u), noise_level=level)
+    before = len(COMPILES)
+    own = gdsmc.sweep(ARM, CTRL, REF, T1_NOISY, conditions=cond, **NOISY)
+    assert chunk_compiles(before) == 1  # its own program indeed
+    np.testing.assert_array_equal(own.ok, shared[u, level].ok)
+    for name, values in own.metrics.items():
+        np.testing.assert_allclose(
+            shared[u, level].metrics[name], values, rtol=1e-12, atol=0, err_msg=name
+        )
+    # the levels do act: other noise, other plants, other numbers
+    rms = [shared[key].metrics["rms_error"] for key in levels]
+    for a, b in zip(rms, rms[1:], strict=False):
+        assert not np.allclose(a, b, equal_nan=True)
 
 
 def test_a_sweep_of_other_gains_reuses_the_program(result):
@@ -160,6 +212,76 @@ def test_summary_equals_numpy_on_ok_samples(result):
         for p in (5, 50, 95):
             np.testing.assert_allclose(s[name][f"p{p}"], np.percentile(v, p), rtol=1e-14)
         assert np.isfinite(s[name]["mean"])
+
+
+def not_reached_last(v, p):
+    """The p-th percentile with NaN (not reached) ranked above every value: numpy's, on
+    the values with NaN replaced by a sentinel above them all (a result at the sentinel's
+    scale is inf)."""
+    x = np.percentile(np.where(np.isnan(v), 1e300, v), p)
+    return np.inf if x > 1e299 else x
+
+
+def test_summary_counts_unreached_samples_above_every_value():
+    """10 ok samples of which 8 never settle: not the statistics of the 2 that did (mean =
+    p50 = p95 = 0.3 s, as when the unsettled were dropped) but p50 = p95 = inf, reached =
+    0.2. With a failed sample (excluded) and 3 of 19 ok samples unsettled, every
+    percentile is numpy's with the unsettled ranked last."""
+    ok = np.ones(10, dtype=bool)
+    settle = np.array([0.3, 0.3, *[np.nan] * 8])
+    s = gdsmc.SweepResult({"settling_time": settle}, ok, keys=None).summary()["settling_time"]
+    assert (s["count"], s["reached"]) == (10, 0.2)
+    assert s["mean"] == s["p50"] == s["p95"] == np.inf
+    assert s["p5"] == 0.3  # between the two settled samples
+
+    rng = np.random.default_rng(0)
+    settle = rng.uniform(0.1, 0.9, 20)
+    settle[[2, 7, 11]] = np.nan
+    ok = np.ones(20, dtype=bool)
+    ok[5] = False
+    rms = rng.uniform(1.0, 2.0, 20)
+    res = gdsmc.SweepResult({"settling_time": settle, "rms_error": rms}, ok, keys=None)
+    out = res.summary()
+    s = out["settling_time"]
+    assert (s["count"], s["reached"]) == (19, 16 / 19)
+    for p in (5, 50, 95):
+        np.testing.assert_allclose(s[f"p{p}"], not_reached_last(settle[ok], p), rtol=1e-14)
+    assert s["p95"] == np.inf and np.isfinite(s["p50"])
+    assert out["rms_error"]["reached"] == 1.0
+    np.testing.assert_allclose(out["rms_error"]["mean"], np.mean(rms[ok]), rtol=1e-14)
+
+
+class Cart(eqx.Module):
+    """m q̈ = F: one cart, a second plant for the one test that needs a reaching phase."""
+
+    m: jax.Array
+
+    def mass_matrix(self, q):
+        return jnp.diag(self.m)
+
+    def bias(self, q, qd):
+        return jnp.zeros_like(q)
+
+    def input_matrix(self, q):
+        return jnp.eye(q.shape[0], dtype=q.dtype)
+
+
+def test_a_metric_not_reached_is_not_a_failed_sample():
+    """A step at 0.1 s whose reaching phase ends at 0.39 s (tests/test_metrics.py), swept to
+    0.3 s: every sample solves, and neither settles nor reaches the surface. They are ok
+    samples with NaN there, counted as not reached, not failed solves."""
+    ctrl = gdsmc.SlidingModeController(lam=5.0, K=2.0, phi=0.05)
+    step = gdsmc.Step(jnp.zeros(1), jnp.array([0.1]), t0=0.1)
+    res = gdsmc.sweep(
+        Cart(jnp.array([1.0])), ctrl, step, 0.3, n=2, key=jax.random.key(0),
+        metrics=("reaching_time", "settling_time"), ts=np.linspace(0.0, 0.3, 31), workers=1,
+    )  # fmt: skip
+    assert np.all(res.ok) and res.n_failed == 0
+    for name in ("reaching_time", "settling_time"):
+        assert np.all(np.isnan(res.metrics[name])), name
+        s = res.summary()[name]
+        assert (s["count"], s["reached"], s["p50"]) == (2, 0.0, np.inf), name
+    assert np.all(np.isfinite(res.metrics["cost"]))
 
 
 def test_keys_are_fold_in_of_the_sweep_key(result):

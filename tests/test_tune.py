@@ -11,9 +11,11 @@ history, trace-count, bounds, FD-comparison and checkpoint tests at once.
 
 import importlib
 import os
+import re
 import shutil
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -230,6 +232,190 @@ def test_checkpoints_resume_exactly(tuned):
     np.testing.assert_array_equal(done.controller.K, r.controller.K)
 
 
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        (dict(cost=gdsmc.TrackingCost(w_error=100.0)), "its 'cost' differs"),
+        (dict(t1=0.4, ts=np.linspace(0.0, 0.4, TS.size)), "its 't1' is 0.5, this run's 0.4"),
+        (dict(plant=gdsmc.ContinuumArm(gdsmc.ArmParams(g=9.8))), "its 'plant' differs"),
+        (dict(batch=2), "its 'batch' is None, this run's 2"),
+        (dict(uncertainty=0.1), "its 'conditions' differs"),
+    ],
+)
+def test_resume_refuses_another_problem(tuned, change, field):
+    """The finished run's checkpoint, resumed with one piece of the problem changed: a
+    `ValueError` naming the file and that piece (today's code resumed the old J0 and best
+    cost under the new problem)."""
+    kw = {"plant": ARM, "t1": T1, **TUNE_KW, **change}
+    plant, t1 = kw.pop("plant"), kw.pop("t1")
+    path = re.escape(str(tuned["path"]))
+    with pytest.raises(ValueError, match=f"checkpoint {path} is for another problem: {field}"):
+        gdsmc.tune(
+            plant, POOR, REF, t1, optimizer=optax.sgd(LR), steps=STEPS, checkpoint=tuned["path"],
+            resume=True, **kw,
+        )  # fmt: skip
+
+
+ADAM_STEPS, ADAM_EVERY = 6, 3
+
+
+def test_adam_resumes_exactly(tmp_path):
+    """An optax.adam run (its state: a step count and two moment arrays, written with the
+    checkpoint's arrays) resumed from its iteration-3 checkpoint ends bit for bit where
+    the run straight through does, the problem given again by equal objects built
+    afresh."""
+    path, mid = tmp_path / "adam.ckpt", tmp_path / "mid.ckpt"
+
+    def copy_mid(it, cost, ctrl):
+        if it == ADAM_EVERY + 1:
+            shutil.copy(path, mid)
+
+    kw = dict(optimizer=optax.adam(0.05), steps=ADAM_STEPS, checkpoint_every=ADAM_EVERY, **TUNE_KW)
+    straight = gdsmc.tune(ARM, POOR, REF, T1, checkpoint=path, callback=copy_mid, **kw)
+    assert gdsmc.checkpoint.read_header(mid)["iteration"] == ADAM_EVERY
+    # The same problem from objects built afresh: equal values, not the same objects.
+    arm = gdsmc.ContinuumArm()
+    poor = gdsmc.SlidingModeController(lam=1.0, K=jnp.asarray(K_WORKING / 10), phi=0.2)
+    kw.update(cost=gdsmc.TrackingCost(), ts=TS.copy())
+    resumed = gdsmc.tune(arm, poor, gdsmc.default_step(arm), T1, checkpoint=mid, resume=True, **kw)
+    assert resumed.message == straight.message == f"completed {ADAM_STEPS} iterations"
+    assert len(resumed.history["cost"]) == ADAM_STEPS + 1
+    _same_history(resumed.history, straight.history)
+    for a, b in ((resumed.controller, straight.controller), (resumed.best, straight.best)):
+        assert jax.tree.structure(a) == jax.tree.structure(b)
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+            np.testing.assert_array_equal(x, y)
+    assert resumed.best_cost == straight.best_cost
+
+
+# --- the parametrisation, bounds and tunable paths -----------------------------------------
+
+
+@pytest.mark.parametrize(
+    "P, workers, rows",
+    [
+        # 12 tangents on 5 workers: size 3, so 4 groups (a fifth would be padding alone).
+        (12, 5, [[0, 1, 2], [3, 4, 5], [6, 7, 8], [9, 10, 11]]),
+        (13, 5, [[0, 1, 2], [3, 4, 5], [6, 7, 8], [9, 10, 11], [12, 12, 12]]),
+        (7, 3, [[0, 1, 2], [3, 4, 5], [6, 6, 6]]),
+        (12, 2, [list(range(6)), list(range(6, 12))]),
+        (4, 4, [[0], [1], [2], [3]]),
+        (25, 2, [list(range(13)), list(range(13, 25)) + [24]]),
+    ],
+)
+def test_tangent_groups(P, workers, rows):
+    """The rows of X in groups of one size ceil(P / workers), ceil(P / size) of them,
+    the last padded with X's last row: no group is all padding."""
+    X = np.arange(P * 2.0).reshape(P, 2)
+    groups = importlib.import_module("gdsmc.objective")._groups(X, workers)
+    assert [g.shape for g in groups] == [(len(rows[0]), 2)] * len(rows)
+    for g, r in zip(groups, rows, strict=True):
+        np.testing.assert_array_equal(g, X[r])
+
+
+@pytest.mark.parametrize("bounds", [(0.0, 1.0), (1.0, 2.0), (-3.0, 0.0), None])
+def test_from_unbounded_stays_inside(bounds):
+    """For every finite x the parameter is strictly inside its open domain (an interval,
+    or (0, inf) for a positive one), eagerly and compiled, where exp and the sigmoid
+    saturate (sigmoid(40) rounds to 1) or underflow; and it is the plain map elsewhere."""
+    from gdsmc.objective import from_unbounded
+
+    lo, hi = (0.0, np.inf) if bounds is None else bounds
+    x = np.array([-1e3, -40.0, 40.0, 1e3])
+    for v in (from_unbounded(x, bounds), jax.jit(lambda x: from_unbounded(x, bounds))(x)):
+        v = np.asarray(v)
+        assert np.all(np.isfinite(v)) and np.all((v > lo) & (v < hi)), v.tolist()
+    plain = np.exp(0.3) if bounds is None else lo + (hi - lo) / (1 + np.exp(-0.3))
+    np.testing.assert_allclose(from_unbounded(0.3, bounds), plain, rtol=1e-15)
+
+
+TERMINAL = gdsmc.SlidingModeController(
+    surface=gdsmc.FastTerminalSurface(lam=5.0, beta=1.0, gamma=0.5),
+    reaching=gdsmc.ConstantRate(K=jnp.asarray(K_WORKING), phi=0.2),
+)
+
+
+def test_bounds_outside_the_declared_interval_are_refused():
+    """γ lives in (0, 1): bounds (0.2, 1.5) are a ValueError naming the path, the bounds
+    and the interval, before anything is traced (today: a NaN bound, every trial a
+    "failed solve")."""
+    traces = importlib.import_module("gdsmc.objective")._TRACES[0]
+    match = r"bounds\['surface.gamma'\] must be 0 < low < high < 1.*\(0, 1\).*\(0.2, 1.5\)"
+    with pytest.raises(ValueError, match=match):  # steps=0: refused before the start's solve
+        gdsmc.tune(
+            ARM, TERMINAL, REF, T1, tunable=("surface.lam", "surface.gamma"),
+            bounds={"surface.gamma": (0.2, 1.5)}, steps=0, **TUNE_KW,
+        )  # fmt: skip
+    assert importlib.import_module("gdsmc.objective")._TRACES[0] == traces
+
+
+TWISTING = gdsmc.SlidingModeController(
+    surface=gdsmc.LinearSurface(lam=5.0),
+    reaching=gdsmc.SuperTwisting(k1=2.0, k2=4.0, phi=0.05),
+)
+
+
+def test_default_tunable_without_K_lists_the_paths():
+    """Super-twisting has no K: the default tunable=("lam", "K") is refused with the
+    controller's tunable paths."""
+    with pytest.raises(ValueError) as err:
+        gdsmc.tune(ARM, TWISTING, REF, T1, steps=1, **TUNE_KW)
+    msg = str(err.value)
+    assert msg.startswith("tune: tunable field 'K' is not an array field"), msg
+    paths = msg.split("its tunable paths are ")[1].split(", ")
+    expected = ["surface.lam", "reaching.k1", "reaching.k2", "reaching.phi", "reaching.eps"]
+    assert paths == ["lam", "phi", *expected]
+
+
+# --- saving a tuned controller -----------------------------------------------------------
+
+
+class UnitMasses(eqx.Module):
+    """q̈ = F on two coordinates: a cheap plant for a short super-twisting tune."""
+
+    def mass_matrix(self, q):
+        return jnp.eye(2, dtype=q.dtype)
+
+    def bias(self, q, qd):
+        return jnp.zeros_like(q)
+
+    def input_matrix(self, q):
+        return jnp.eye(2, dtype=q.dtype)
+
+
+def _same_module(a, b):
+    assert jax.tree.structure(a) == jax.tree.structure(b)  # classes and static fields
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        assert type(x) is type(y) and x.dtype == y.dtype and x.shape == y.shape
+        np.testing.assert_array_equal(x, y)
+
+
+def test_tuned_controllers_save_and_load(tuned, tmp_path):
+    """The paper's SMC and a super-twisting SMC after `tune` (their tuned gains broadcast
+    to one per coordinate, the others scalars) load from the file alone, equal leaf for
+    leaf, bit for bit; the untuned controller is no template for them (equinox's leaf
+    serialisation refuses the shapes)."""
+    ref = gdsmc.Step(jnp.zeros(2), jnp.array([0.1, -0.05]))
+    twisted = gdsmc.tune(
+        UnitMasses(), TWISTING, ref, 0.3, tunable=("surface.lam", "reaching.k1", "reaching.k2"),
+        steps=1, ts=np.linspace(0.0, 0.3, 7), progress=False, workers=2,
+    )  # fmt: skip
+    assert twisted.history["cost"].shape == (2,)
+    assert twisted.controller.reaching.k1.shape == (2,) and TWISTING.reaching.k1.shape == ()
+    paper = tuned["result"].controller
+    for name, ctrl in (("paper", paper), ("twisting", twisted.controller)):
+        gdsmc.save(tmp_path / f"{name}.json", ctrl)
+        _same_module(gdsmc.load(tmp_path / f"{name}.json"), ctrl)
+    with pytest.raises(Exception, match="shape"):
+        eqx.tree_deserialise_leaves(_leaf_file(tmp_path, twisted.controller), TWISTING)
+
+
+def _leaf_file(folder, module):
+    path = folder / "leaves.eqx"
+    eqx.tree_serialise_leaves(path, module)
+    return path
+
+
 # --- rejected steps ---------------------------------------------------------------------
 
 
@@ -289,17 +475,18 @@ def test_nan_steps_are_rejected_then_tuning_stops():
 
 def test_default_tuner_converges_from_a_poor_start():
     """Issue 15's poor start, with nothing but `steps` set (and the module's 101-point
-    save grid, so the compiled gradient is `tuned`'s): λ = 0.8, K = 0.05 on every
-    coordinate, φ = 0.5, the 2 s step test, `TrackingCost()`. The default (gradient
-    descent with an Armijo line search) must reach half the initial cost in 25 steps
-    (the old default sgd(0.5) reached 0.84x), and lower it at every accepted step."""
+    save grid): λ = 0.8, K = 0.05 on every coordinate, φ = 0.5, the 2 s step test,
+    `TrackingCost()`. The default (Levenberg–Marquardt on the cost's residuals) must reach
+    a tenth of the initial cost in 25 steps (the old defaults: sgd(0.5) reached 0.84x,
+    `ArmijoDescent()` 0.34x; benchmarks/step_rules.py), and lower it at every accepted
+    step."""
     poor = gdsmc.SlidingModeController(lam=0.8, K=jnp.full(6, 0.05), phi=0.5)
     ts = np.linspace(0.0, 2.0, TS.size)
     r = gdsmc.tune(ARM, poor, REF, 2.0, steps=25, ts=ts, progress=False, workers=2)
     cost = r.history["cost"]
     print(f"poor start: {cost[-1] / cost[0]:.3f} of the initial cost after 25 steps")
     assert r.message == "completed 25 iterations"
-    assert cost[-1] <= 0.5 * cost[0]
+    assert cost[-1] <= 0.1 * cost[0]
     assert np.all(np.diff(cost) < 0)
 
 
