@@ -4,7 +4,6 @@ user's own law with state (the README example) against the theory it is built on
 from typing import ClassVar
 
 import equinox as eqx
-import hypothesis
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -29,11 +28,17 @@ def _vec(lo, hi):
     return st.lists(st.floats(lo, hi), min_size=N, max_size=N).map(np.array)
 
 
+def _nonzero_vec(hi):
+    """Entries in [-hi, -1e-9] or [1e-9, hi]: sgn(S) is defined (drawn directly, not
+    filtered: hypothesis often draws 0.0, and filtering failed its health check)."""
+    entry = st.tuples(st.floats(1e-9, hi), st.booleans()).map(lambda p: p[0] if p[1] else -p[0])
+    return st.lists(entry, min_size=N, max_size=N).map(np.array)
+
+
 @pytest.mark.parametrize("switching", list(SW))
 @settings(max_examples=25, deadline=None)
-@given(S=_vec(-2.0, 2.0), x=_vec(0.0, 5.0), K=_vec(0.0, 10.0), phi=_vec(0.01, 1.0))
+@given(S=_nonzero_vec(2.0), x=_vec(0.0, 5.0), K=_vec(0.0, 10.0), phi=_vec(0.01, 1.0))
 def test_laws_match_their_definitions(switching, S, x, K, phi):
-    hypothesis.assume(switching != "sign" or np.all(np.abs(S) > 1e-12))
     sw = SW[switching](S / phi)
     eps, alpha, k = 0.01, 0.4, 3.0
     cases = [
