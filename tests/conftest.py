@@ -1,6 +1,5 @@
 """Tests run in float64 with strict dtype promotion, as diffrax's own suite does."""
 
-import os
 import pathlib
 import sys
 
@@ -10,11 +9,6 @@ import pytest
 # The experiment scripts, importable by the tests of the experiments. The suite compiles
 # with XLA's defaults, as users' code is: no compiler flags here.
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
-
-
-def default_xla_env(**extra) -> dict:
-    """The environment for a child process: this process's, with `extra` variables set."""
-    return {**os.environ, **extra}
 
 
 jax.config.update("jax_enable_x64", True)

@@ -7,7 +7,6 @@ import threading
 
 import jax
 import pytest
-from conftest import default_xla_env
 
 from gdsmc import parallel
 
@@ -33,8 +32,7 @@ print("finished", float(np.max(two.metrics["rms_error"])))
 
 def test_noise_free_chunks_side_by_side_finish():
     """Fails, rather than hangs, if two noise-free sweep chunks side by side deadlock."""
-    # XLA's default code generators, as users run it (conftest.py sets another for speed)
-    env = default_xla_env(PYTHONPATH=os.pathsep.join(sys.path))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     try:
         done = subprocess.run(
             [sys.executable, "-c", SIDE_BY_SIDE],

@@ -302,6 +302,8 @@ print(json.dumps({{"ok": r.ok.tolist(), **{{k: v.tolist() for k, v in r.metrics.
 
 
 def test_two_host_devices_give_the_same_samples(result):
+    # Not a compiler setting: two host devices to shard over, as a user's
+    # `robustness_sweep.py --devices 2` asks for (the programs compile as always).
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
     env = dict(os.environ, XLA_FLAGS=flags.strip())
     code = CHILD.format(tests=str(pathlib.Path(__file__).parent))
