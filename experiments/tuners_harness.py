@@ -467,6 +467,15 @@ def cma_es(r: Run) -> str:
         params = es.default_params.replace(std_init=jnp.asarray(r.settings.sigma0))
         key = jax.random.key(r.seed)
         state = es.init(key, x0, params)
+    return _generations(r, ev, es, state, params, key)
+
+
+def _generations(r: Run, ev, es, state, params, key) -> str:
+    """evosax's ask/tell loop for `r.settings.steps` generations, each population
+    evaluated as one batch (`ev.values`)."""
+    import jax
+    import jax.numpy as jnp
+
     for gen in range(r.settings.steps):
         k_ask, k_tell = jax.random.split(jax.random.fold_in(key, gen))
         with _library_promotion():
@@ -497,14 +506,7 @@ def pso(r: Run) -> str:
         es = PSO(population_size=size, solution=jnp.asarray(ev.x0))
         params = es.default_params
         state = es.init(key, jnp.asarray(X), jnp.asarray(f), params)
-    for gen in range(r.settings.steps):
-        k_ask, k_tell = jax.random.split(jax.random.fold_in(key, gen))
-        with _library_promotion():
-            X, state = es.ask(k_ask, state, params)
-        f = ev.values(np.asarray(X))
-        with _library_promotion():
-            state, _ = es.tell(k_tell, X, jnp.asarray(f), state, params)
-    return f"completed {r.settings.steps} generations"
+    return _generations(r, ev, es, state, params, key)
 
 
 def _optuna(make_sampler: Callable[[int], object]) -> Callable[[Run], str]:
