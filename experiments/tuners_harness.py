@@ -297,36 +297,14 @@ def unflatten(obj, x) -> dict:
 
 
 def batch_values(obj, X, key) -> np.ndarray:
-    """J at the rows of X (flat unbounded parameters), NaN where a solve failed: vmapped
-    batches, one group per worker side by side.
-
-    gdsmc's Objective has no public batched value yet (`jax.vmap` cannot go through
-    `Objective.value`, which returns a Python float, and its closed loop is private):
-    with `obj.values(params_batch, key)` (a params dict with a leading batch axis ->
-    (costs, oks)) it is used; until then, the program of its finite differences, in the
-    same groups (one row per worker: its value program side by side instead).
-    """
+    """J at the rows of X (flat unbounded parameters), NaN where a solve failed:
+    `Objective.values` (vmapped batches, one group per worker side by side)."""
     import jax
     from jax.flatten_util import ravel_pytree
 
-    from gdsmc import objective as gobj
-    from gdsmc.parallel import thread_map
-
     X = np.atleast_2d(np.asarray(X, dtype=float))
-    if hasattr(obj, "values"):
-        batch = jax.vmap(ravel_pytree(obj.params)[1])(X)
-        costs, oks = obj.values(batch, key)
-    elif len(X) <= obj.workers:
-        outs = list(thread_map(lambda x: obj.evaluate_value(unflatten(obj, x), key), X, len(X)))
-        costs, oks = np.array([o[0] for o in outs]), np.array([o[1] for o in outs])
-    else:
-        groups = gobj._groups(X, min(obj.workers, len(X)))
-        run = lambda G: gobj._costs(obj._problem, obj.params, G, key)  # noqa: E731
-        outs = list(thread_map(run, groups, len(groups)))
-        costs = np.concatenate([np.asarray(o[0]) for o in outs])[: len(X)]
-        oks = np.concatenate([np.asarray(o[1]) for o in outs])[: len(X)]
-    costs, oks = np.asarray(costs, float), np.asarray(oks, bool)
-    return np.where(oks & np.isfinite(costs), costs, np.nan)
+    costs, _ = obj.values(jax.vmap(ravel_pytree(obj.params)[1])(X), key)
+    return np.asarray(costs, float)
 
 
 class Evaluator:

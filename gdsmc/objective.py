@@ -402,7 +402,8 @@ class Objective:
     non-finite), and `evaluate(params, key) -> (cost, grad, ok)` and
     `evaluate_value(params, key) -> (cost, ok)` that report instead of raising; for a
     cost with residuals (`TrackingCost`), `evaluate_residuals(params, key) -> (cost,
-    residuals, jacobian, ok)`. Gradients are with respect to the unbounded params.
+    residuals, jacobian, ok)`; `values(params_batch, key) -> (costs, oks)` at a batch
+    of points, vmapped. Gradients are with respect to the unbounded params.
     """
 
     def __init__(
@@ -551,6 +552,31 @@ class Objective:
         key = jax.random.key(0) if key is None else key
         c, ok = _value(self._problem, params, key)
         return float(c), bool(ok) and bool(np.isfinite(float(c)))
+
+    def values(self, params_batch, key: PRNGKeyArray | None = None):
+        """(costs, oks), numpy (B,): J at each of a batch of params, without gradients
+        (what a population-based search or a grid needs).
+
+        `params_batch` is a params dict whose every leaf has a leading batch axis B (for
+        instance `jax.vmap` of `obj.params`-shaped rows, or a stack of them). The points
+        run as one vmapped program per group of rows, the groups side by side from
+        `workers` threads, each point on `key`'s batch of conditions as `value` runs
+        it. ok[i] is False when a solve of point i failed or its cost is not finite: its
+        cost is then not a result (NaN here).
+        """
+        key = jax.random.key(0) if key is None else key
+        p = self._problem
+        X = np.asarray(jax.vmap(lambda t: ravel_pytree(t)[0])(params_batch))
+        if X.ndim != 2 or X.shape[1] != ravel_pytree(self.params)[0].size:
+            raise ValueError(
+                f"Objective.values: params_batch must hold a batch of {self.tunable} "
+                f"shaped like Objective.params, got flattened rows of shape {X.shape}"
+            )
+        groups = _groups(X, min(self.workers, len(X)))
+        outs = list(thread_map(lambda G: _costs(p, self.params, G, key), groups, len(groups)))
+        costs = np.concatenate([np.asarray(o[0]) for o in outs])[: len(X)]
+        oks = np.concatenate([np.asarray(o[1]) for o in outs])[: len(X)] & np.isfinite(costs)
+        return np.where(oks, costs, np.nan), oks
 
     def value(self, params, key: PRNGKeyArray | None = None) -> float:
         """J; a `RuntimeError` if a solve failed or the cost is not finite."""

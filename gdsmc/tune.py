@@ -58,7 +58,11 @@ class TuneResult:
     - `initial_cost`: the cost at the start.
     - `history`: per accepted iterate (0 = start): `cost`, `grad_norm` (of the gradient of
       J/J0 in the unbounded parameters), `step_scale` (1, or less after rejected trials),
-      `time` (s since the start) and one (iterations, n) array per tuned parameter.
+      `time` (s since the start), `evaluations` (the objective's evaluations so far,
+      rejected trials included: a cost, or a cost with its exact derivatives, counts one;
+      with `gradient="fd"` a cost with its derivatives counts its 2P + 1 central-difference
+      points; each evaluation runs `batch` solves) and one (iterations, n) array per tuned
+      parameter.
     - `message`: why tuning stopped.
     - `traces`: how many times the objective was traced (compiled) in this call.
     """
@@ -87,6 +91,7 @@ class _State:
     history: dict
     r: np.ndarray | None = None  # the residuals and their Jacobian, for a rule that needs them
     jac: np.ndarray | None = None
+    evaluations: int = 0  # the objective's evaluations so far (`TuneResult.history`)
 
 
 def tune(
@@ -197,7 +202,7 @@ def tune(
             obj, rule, state, key_at(it if split else it + 1), log_bounds, max_retries, value_only
         )
         if split:
-            step = _reevaluate(obj, rule, step, key_at(it + 1))
+            step = _reevaluate(obj, rule, state, step, key_at(it + 1))
         if isinstance(step, str):
             message = f"stopped at iteration {it}: {step}; returning the best controller so far"
             if "failed" in step:
@@ -270,6 +275,13 @@ class _Point:
     ok: bool
 
 
+def _evaluations(obj, theta, value_only=False) -> int:
+    """How many evaluations `_evaluate` counts (`TuneResult.history["evaluations"]`)."""
+    if value_only or obj.mode != "fd":
+        return 1
+    return 2 * sum(int(np.size(v)) for v in theta.values()) + 1
+
+
 def _evaluate(obj, rule, theta, key, value_only=False) -> _Point:
     """What `rule` needs at `theta` on `key`'s batch (the cost alone if `value_only`)."""
     if value_only:
@@ -300,10 +312,14 @@ def _start(obj, rule, key) -> _State:
             "non-finite cost/gradient; start from gains that simulate"
         )
     c, g = point.c, point.g
+    n = _evaluations(obj, theta)
     history = {"cost": [c], "grad_norm": [_norm(g, c)], "step_scale": [1.0], "time": [0.0]}
+    history["evaluations"] = [n]
     history.update({p: [v] for p, v in _values(obj, theta).items()})
     theta = {p: np.asarray(v) for p, v in theta.items()}
-    return _State(theta, rule.init(theta), c, g, 0, c, c, theta, history, point.r, point.jac)
+    state = _State(theta, rule.init(theta), c, g, 0, c, c, theta, history, point.r, point.jac)
+    state.evaluations = n
+    return state
 
 
 @dataclasses.dataclass(frozen=True)
@@ -323,6 +339,7 @@ def _step(obj, rule, state, key, log_bounds, max_retries, value_only=False):
     for _ in range(max_retries + 1):
         cand, rule_state = rule.propose(state.rule_state, here, scale, log_bounds)
         point = _evaluate(obj, rule, cand, key, value_only)
+        state.evaluations += _evaluations(obj, cand, value_only)
         trial = _local(cand, point, inv_j0)
         if point.ok and rule.accepts(here, trial):
             return _Step(cand, rule.accepted(rule_state, scale, here, trial), point, scale)
@@ -334,11 +351,12 @@ def _step(obj, rule, state, key, log_bounds, max_retries, value_only=False):
     return f"{tries}, none lowered the cost enough (a minimum to the step rule's resolution)"
 
 
-def _reevaluate(obj, rule, step, key):
+def _reevaluate(obj, rule, state, step, key):
     """The accepted trial's cost and derivatives on the next iteration's batch."""
     if isinstance(step, str):
         return step
     point = _evaluate(obj, rule, step.theta, key)
+    state.evaluations += _evaluations(obj, step.theta)
     if not point.ok:
         return "the next batch failed at the accepted step: its solve failed or was non-finite"
     return dataclasses.replace(step, point=point)
@@ -356,6 +374,7 @@ def _record(obj, state, step, elapsed):
     h["grad_norm"].append(_norm(p.g, state.j0))
     h["step_scale"].append(step.scale)
     h["time"].append(elapsed)
+    h["evaluations"].append(state.evaluations)
     for path, v in _values(obj, step.theta).items():
         h[path].append(v)
 
@@ -486,4 +505,5 @@ def _load(path, obj, rule, problem):
         h,
         arrays.get("r"),
         arrays.get("jac"),
+        int(h["evaluations"][-1]),
     )

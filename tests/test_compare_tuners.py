@@ -146,6 +146,11 @@ def tiny():
 
         return counted
 
+    def counted_batch(self, params_batch, key=None):
+        counts.append(len(next(iter(params_batch.values()))))
+        return base_values(self, params_batch, key)
+
+    base_values = base.values
     obj = TINY.objective(gradient="fd")
     j0 = obj.value(obj.params, TINY.eval_key)
     budget = H.Budget(600.0, EVALS)
@@ -154,6 +159,7 @@ def tiny():
         mp.setattr(base, "evaluate", counting(base.evaluate, True))
         mp.setattr(base, "evaluate_residuals", counting(base.evaluate_residuals, True))
         mp.setattr(base, "evaluate_value", counting(base.evaluate_value, False))
+        mp.setattr(base, "values", counted_batch)
         for name in names:
             counts.clear()
             results[name] = H.run_tuner(TINY, name, 0, budget, SETTINGS, fresh_compile=False)
@@ -175,11 +181,9 @@ def test_every_tuner_improves_on_the_start_of_a_tiny_problem(tiny):
 def test_evaluations_are_counted_as_objective_saw_them(tiny):
     """Every tuner's count, `gdsmc.tune`'s rejected trials included, is what Objective
     computed (each finite-difference gradient 2P + 1 = 9 points), in records whose times
-    never decrease; tune's Objective is gdsmc's again afterwards. (Populations run
-    Objective's batch program directly: their counts are checked on `Quadratic`.)"""
+    never decrease, populations and optuna's trials (`Objective.values`) included; tune's
+    Objective is gdsmc's again afterwards."""
     for name, res in tiny["results"].items():
-        if name in ("cma-es", "pso"):
-            continue
         assert res.trace["evals"][-1] == tiny["counted"][name], name
         assert np.all(np.diff(res.trace["t"]) >= 0), name
     assert np.all(np.diff(tiny["results"]["fd"].trace["evals"]) == 9)

@@ -149,6 +149,20 @@ class SquaredError(eqx.Module):
         return jnp.mean(traj.e**2)
 
 
+def test_values_at_a_batch_equal_each_point_evaluated_alone(objective):
+    """`Objective.values` at three points (two groups of the workers' size, the last
+    padded) gives each point's `evaluate_value`."""
+    flat, unravel = ravel_pytree(objective.params)
+    X = flat[None] + np.array([[0.0] * flat.size, [0.3, -0.2, 0.1, 0.0], [-0.4, 0.5, 0.0, 0.2]])
+    costs, oks = objective.values(jax.vmap(unravel)(X))
+    assert costs.shape == oks.shape == (3,) and oks.all()
+    alone = [objective.evaluate_value(unravel(x)) for x in X]
+    np.testing.assert_allclose(costs, [c for c, _ in alone], rtol=1e-12)
+    assert len(set(np.round(costs, 12))) == 3
+    with pytest.raises(ValueError, match="Objective.values: params_batch must hold"):
+        objective.values({p: v[None, :1] for p, v in objective.params.items()})
+
+
 def test_residuals_of_a_cost_without_them_are_refused(objective):
     obj = gdsmc.Objective(PLANT, CTRL, REF, T1, cost=SquaredError(), **KW)
     traces = _traces()
@@ -393,6 +407,10 @@ def test_rules_on_resampled_batches(calls, rule, derivatives, trials):
         assert rest[0] == (derivatives, k + 1), (k, calls)
         rest = rest[1:]
     assert rest == []
+    # the history counts every evaluation, trials and re-evaluations included
+    evals = r.history["evaluations"]
+    assert evals.shape == r.history["cost"].shape and evals[-1] == len(calls), (evals, calls)
+    assert np.all(np.diff(evals) >= 2)  # each iteration: >= 1 trial, then the next batch
 
 
 # --- the default and bad input ----------------------------------------------------------------

@@ -144,6 +144,10 @@ def test_fd_mode_agrees_with_autodiff(tuned):
     r_ad = tuned["result"]
     r_fd = two_steps(gradient="fd")
     assert r_fd.traces <= 1
+    # an FD gradient is 2P + 1 costs (P tuned values), an exact one counts one evaluation
+    P = sum(r_fd.history[name][0].size for name in ("lam", "K"))
+    np.testing.assert_array_equal(r_fd.history["evaluations"], (2 * P + 1) * np.arange(1, 4))
+    np.testing.assert_array_equal(two_steps().history["evaluations"], [1, 2, 3])
     np.testing.assert_allclose(r_fd.history["cost"], r_ad.history["cost"][:3], rtol=1e-6)
     for name in ("lam", "K"):
         step = np.log(r_ad.history[name][2]) - np.log(r_ad.history[name][0])
