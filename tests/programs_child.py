@@ -8,6 +8,10 @@ first: the plain jit path (cache off) and the kept path; saves the plain results
 again, damaged (the simulate program overwritten with junk first): the kept path only,
 counting traces of the closed loop's vector field and of the objective's loss.
 Prints one JSON line.
+
+The arm has one module: what is kept, read and replaced does not depend on the arm's size,
+and the "first" run compiles its simulate and gradient programs twice (plain, exported),
+which the default arm's three modules make several times longer.
 """
 
 import json
@@ -30,11 +34,11 @@ mode, directory = sys.argv[1], pathlib.Path(sys.argv[2])
 jax.config.update("jax_compilation_cache_dir", str(directory / "jax"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
-ARM = gdsmc.ContinuumArm()
+ARM = gdsmc.ContinuumArm(gdsmc.ArmParams.uniform(1))
 REF = gdsmc.default_step(ARM)
 T1 = 0.3
 TS = np.linspace(0.0, T1, 31)
-CTRL = gdsmc.SlidingModeController(lam=5.0, K=jnp.array([50.0, 50, 50, 1, 1, 1]), phi=0.2)
+CTRL = gdsmc.SlidingModeController(lam=5.0, K=jnp.array([50.0, 1.0]), phi=0.2)
 FIELDS = ("ts", "q", "qd", "z", "F", "u", "S", "e")
 
 traces = [0]

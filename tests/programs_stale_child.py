@@ -4,13 +4,13 @@ would run a stale program. Each run is a fresh process that reads DIR's programs
     python tests/programs_stale_child.py MODE DIR [PROBLEMS_JSON]
 
 keep: a one-module arm's `Objective.value` with a user sampler `Heavier(f=1)` and a noisy
-  `simulate`, cache on (the programs a later process could wrongly reuse).
+  `simulate`, cache on (the programs a later process could wrongly reuse); then, equinox
+  imported with EQX_ON_ERROR=nan, a failing `eqx.error_if` through `programs.call` with
+  the cache on in DIR/eqx (a NaN program is kept there alone).
 check: in a fresh process, `Heavier(f=3)`'s value, then, with `jax_threefry_partitionable`
   flipped, the noisy `simulate`: each with the cache off, then on.
-eqx-nan: equinox imported with EQX_ON_ERROR=nan; a failing `eqx.error_if` through
-  `programs.call`, cache on (a NaN program is kept).
-eqx-raise: equinox imported with EQX_ON_ERROR=raise, then os.environ set to nan; the same
-  call with the cache off, then on (each either raises or returns a value).
+eqx-raise: equinox imported with EQX_ON_ERROR=raise, then os.environ set to nan; the
+  error check with the cache off, then on in DIR (each either raises or returns a value).
 problems: each problem of PROBLEMS_JSON (a list of dicts: `problem`'s arguments and
   `partitionable`, the `jax_threefry_partitionable` it runs under), its `Objective.value`
   with the cache off, then on, in order.
@@ -120,19 +120,22 @@ def run_problems(specs):
     return out
 
 
+def kept_files(folder):
+    return sorted(p.name.split("-")[0] for p in folder.glob("*.jaxexport"))
+
+
 if mode == "keep":
     programs.enable_program_cache(directory)
     result = {"value": value(1.0), "q": noisy_q()}
+    programs.enable_program_cache(directory / "eqx")
+    result.update(check=error_check(), eqx_files=kept_files(directory / "eqx"))
 elif mode == "check":
     result = {"value": off_then_on(lambda: value(3.0))}
     jax.config.update("jax_threefry_partitionable", not jax.config.jax_threefry_partitionable)
     result["q"] = off_then_on(noisy_q)
-elif mode == "eqx-nan":
-    programs.enable_program_cache(directory)
-    result = {"check": error_check()}
 elif mode == "eqx-raise":
     result = {"check": off_then_on(error_check)}
 else:
     result = {"values": run_problems(json.loads(sys.argv[3]))}
-result["files"] = sorted(p.name.split("-")[0] for p in directory.glob("*.jaxexport"))
+result["files"] = kept_files(directory)
 print(json.dumps(result))

@@ -193,10 +193,21 @@ def test_the_key_holds_every_jax_setting_and_equinox_s_own_settings(monkeypatch)
 
 
 @pytest.fixture(scope="module")
-def stale(tmp_path_factory):
-    directory = tmp_path_factory.mktemp("stale")
-    keep = _child("keep", directory, script=STALE)
-    return keep, _child("check", directory, script=STALE)
+def stale_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("stale")
+
+
+@pytest.fixture(scope="module")
+def kept(stale_dir):
+    """The first process of the stale cases, the cache on: the user sampler's value and
+    the noisy simulate in stale_dir, then the NaN-on-error check, kept alone in
+    stale_dir/eqx."""
+    return _child("keep", stale_dir, script=STALE)
+
+
+@pytest.fixture(scope="module")
+def stale(stale_dir, kept):
+    return kept, _child("check", stale_dir, script=STALE)
 
 
 def test_a_user_sampler_gets_its_own_value_not_a_kept_program_of_another(stale):
@@ -215,12 +226,11 @@ def test_a_flipped_jax_flag_gets_a_fresh_trace_not_the_kept_program(stale):
     np.testing.assert_array_equal(cached, plain)
 
 
-def test_equinox_settings_are_what_equinox_read_at_import(tmp_path):
+def test_equinox_settings_are_what_equinox_read_at_import(kept, stale_dir):
     """A NaN-on-error program kept by one process is not run by a process whose equinox
     read EQX_ON_ERROR=raise at import (and whose os.environ says nan afterwards)."""
-    kept = _child("eqx-nan", tmp_path, script=STALE)
-    assert math.isnan(kept["check"]) and kept["files"] == ["checked"]
-    plain, cached = _child("eqx-raise", tmp_path, script=STALE)["check"]
+    assert math.isnan(kept["check"]) and kept["eqx_files"] == ["checked"]
+    plain, cached = _child("eqx-raise", stale_dir / "eqx", script=STALE)["check"]
     assert plain == "EquinoxRuntimeError"
     assert cached == plain
 

@@ -14,9 +14,11 @@ import robustness_sweep  # noqa: E402
 # 3 samples in chunks of 2: the last chunk is padded, the padding must not leak out. No
 # tuning step (tune's loop and gradients are tests/test_tune.py's and test_gradients.py's):
 # the three controllers are then the same gains, through three paths of the experiment.
+# A one-module arm: what is written and how it is summarised does not depend on the arm,
+# whose three modules (tests/test_reproduce_paper.py runs them) compile several times longer.
 TINY = ["--sweep.n", "3", "--sweep.chunk", "2", "--sweep.levels", "0", "0.4",
         "--reference.t1", "0.3", "--tuning.steps", "0", "--robust.batch", "1",
-        "--output.no-cache"]  # fmt: skip
+        "--arm.modules", "1", "--output.no-cache"]  # fmt: skip
 PLOTS = ("box_rms_error.png", "box_overshoot.png")
 
 

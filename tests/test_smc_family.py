@@ -4,7 +4,8 @@ exponential rate's decay; super-twisting's O(dt) band under sample-and-hold; the
 gain's rise and bound; and the controller state integrated by every solver.
 
 The theory runs use a unit double integrator (q̈ = F + d(t)), where the surface dynamics
-are exactly Ṡ = r + d; the equivalence runs use the arm.
+are exactly Ṡ = r + d; the equivalence runs use the arm, the gradient checks a one-module
+arm.
 """
 
 import math
@@ -467,30 +468,35 @@ def test_controller_state_is_integrated_by_every_solver(solver):
 
 # --- exact gradients of every parameter, against central differences ----------------------------
 
-# Each surface and each reaching law once, on the arm's step test, under sample-and-hold
-# RK4 (dt = 0.1 ms, inside the loop's explicit stability limit): on a fixed grid the
-# derivative is that of the computed cost, so central differences confirm it to ~1e-8,
-# with no adaptive-step noise. The paper's law runs with "sat" on the ±20% perturbed arm
-# (the controller's model the nominal one): the kink of sat at |S| = φ, which an adaptive
-# solve's sensitivity resolves only like ~√rtol, and the model error, both in the gradient.
-K_ARM = jnp.array([20.0, 20, 20, 0.5, 0.5, 0.5])
+# Each surface and each reaching law once, on a one-module arm's step test, under
+# sample-and-hold RK4 (dt = 0.1 ms, inside the loop's explicit stability limit): on a fixed
+# grid the derivative is that of the computed cost, so central differences confirm it to
+# ~1e-8, with no adaptive-step noise. The paper's law runs with "sat" on the ±20% perturbed
+# arm (the controller's model the nominal one): the kink of sat at |S| = φ, which an
+# adaptive solve's sensitivity resolves only like ~√rtol, and the model error, both in the
+# gradient. One module: the laws' derivatives do not depend on the arm's size, and each
+# family's forward and reverse programs compile about twice as long on three modules.
+GRAD_ARM = gdsmc.ContinuumArm(gdsmc.ArmParams.uniform(1))
+GRAD_REF = gdsmc.default_step(GRAD_ARM)
+GRAD_PERTURBED = gdsmc.ContinuumArm(GRAD_ARM.params.perturbed(jax.random.key(2), 0.2))
+K_ARM = jnp.array([20.0, 0.5])
 GRAD_FAMILIES = {
-    "linear+constant": (LinearSurface(5.0), ConstantRate(K_ARM, 0.2, "sat"), PERTURBED),
-    "pid+exponential": (gdsmc.PIDSurface(5.0), ExponentialRate(K_ARM, 2.0, 0.2), ARM),
+    "linear+constant": (LinearSurface(5.0), ConstantRate(K_ARM, 0.2, "sat"), GRAD_PERTURBED),
+    "pid+exponential": (gdsmc.PIDSurface(5.0), ExponentialRate(K_ARM, 2.0, 0.2), GRAD_ARM),
     "terminal+power": (
         TerminalSurface(3.0, 0.6, 1e-2),
         gdsmc.PowerRate(K_ARM, 0.5, 0.2, eps=1e-2),
-        ARM,
+        GRAD_ARM,
     ),
     "fast-terminal+super-twisting": (
         gdsmc.FastTerminalSurface(4.0, 1.0, 0.6, 1e-2),
         SuperTwisting(K_ARM, 2 * K_ARM, 0.2, eps=1e-2),
-        ARM,
+        GRAD_ARM,
     ),
     "nonsingular-terminal+adaptive": (
         gdsmc.NonsingularTerminalSurface(2.0, 1.5, 1e-2),
         AdaptiveRate(K_ARM, 50.0, 1.0, 0.2),
-        ARM,
+        GRAD_ARM,
     ),
 }
 GRAD_T1, GRAD_DT, FD_STEP = 0.3, 1e-4, 1e-4
@@ -517,9 +523,15 @@ def _scaled_cost(s, ctrl, plant, adjoint):
         where, ctrl, [x * jnp.exp(si) for x, si in zip(where(ctrl), s, strict=True)]
     )
     traj = gdsmc.simulate(
-        plant, scaled, REF, GRAD_T1, model=ARM, solver=gdsmc.FixedStep(GRAD_DT), adjoint=adjoint
+        plant,
+        scaled,
+        GRAD_REF,
+        GRAD_T1,
+        model=GRAD_ARM,
+        solver=gdsmc.FixedStep(GRAD_DT),
+        adjoint=adjoint,
     )
-    return gdsmc.TrackingCost()(traj, REF)
+    return gdsmc.TrackingCost()(traj, GRAD_REF)
 
 
 @eqx.filter_jit

@@ -91,9 +91,11 @@ def test_tune_lowers_the_cost(tuned):
 def test_tune_history_and_gains(tuned):
     r = tuned["result"]
     h = r.history
-    assert set(h) == {"cost", "grad_norm", "step_scale", "time", "lam", "K"}
-    for key in ("cost", "grad_norm", "step_scale", "time"):
+    assert set(h) == {"cost", "grad_norm", "step_scale", "time", "evaluations", "lam", "K"}
+    for key in ("cost", "grad_norm", "step_scale", "time", "evaluations"):
         assert h[key].shape == (STEPS + 1,), key
+    # sgd: one evaluation (cost and gradient) per iteration, the start's first
+    np.testing.assert_array_equal(h["evaluations"], np.arange(1, STEPS + 2))
     assert h["lam"].shape == h["K"].shape == (STEPS + 1, 6)
     assert np.all(np.diff(h["time"]) >= 0) and h["time"][0] == 0.0
     assert np.all(h["grad_norm"] > 0) and np.all(np.isfinite(h["grad_norm"]))
