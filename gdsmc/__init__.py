@@ -4,13 +4,22 @@ The flow follows the paper: parameters -> arm model -> controller -> closed-loop
 simulation -> metrics and cost -> tuning -> sweeps.
 """
 
+from . import actuators as actuators
 from . import checkpoint as checkpoint
+from . import digital as digital
+from . import estimators as estimators
 from . import metrics as metrics
 from . import parallel as parallel
 from . import plants as plants
 from . import programs as programs
 from . import reaching as reaching
+from . import sensors as sensors
 from . import surfaces as surfaces
+from .actuators import AbstractActuator as AbstractActuator
+from .actuators import Chain as Chain
+from .actuators import Lag as Lag
+from .actuators import RateLimit as RateLimit
+from .actuators import Saturation as Saturation
 from .conditions import Conditions as Conditions
 from .controllers import AbstractController as AbstractController
 from .controllers import ComputedTorqueController as ComputedTorqueController
@@ -27,12 +36,21 @@ from .disturbances import noise_for_std as noise_for_std
 from .dynamics import ContinuumArm as ContinuumArm
 from .dynamics import Plant as Plant
 from .dynamics import forward_dynamics as forward_dynamics
+from .estimators import AbstractEstimator as AbstractEstimator
+from .estimators import DirtyDerivative as DirtyDerivative
+from .estimators import ExtendedStateObserver as ExtendedStateObserver
+from .estimators import HighGainObserver as HighGainObserver
+from .estimators import LevantDifferentiator as LevantDifferentiator
+from .estimators import TrueState as TrueState
 from .objective import Objective as Objective
 from .params import ArmParams as ArmParams
 from .reaching import AbstractReaching as AbstractReaching
+from .reaching import AbstractSampledReaching as AbstractSampledReaching
 from .reaching import AdaptiveRate as AdaptiveRate
 from .reaching import ConstantRate as ConstantRate
 from .reaching import ExponentialRate as ExponentialRate
+from .reaching import GaoRate as GaoRate
+from .reaching import ImplicitRate as ImplicitRate
 from .reaching import PowerRate as PowerRate
 from .reaching import SuperTwisting as SuperTwisting
 from .references import AbstractReference as AbstractReference
@@ -43,6 +61,8 @@ from .references import default_step as default_step
 from .rkc import RKC as RKC
 from .rosenbrock import Rodas4 as Rodas4
 from .rosenbrock import Rodas5P as Rodas5P
+from .sensors import AbstractSensor as AbstractSensor
+from .sensors import Quantizer as Quantizer
 from .serialize import load as load
 from .serialize import save as save
 from .simulate import RK4 as RK4
@@ -65,32 +85,48 @@ from .tune import tune as tune
 
 __all__ = [
     # submodules
+    "actuators",
     "checkpoint",
+    "digital",
+    "estimators",
     "metrics",
     "parallel",
     "plants",
     "programs",
     "reaching",
+    "sensors",
     "surfaces",
     # classes and functions
+    "AbstractActuator",
     "AbstractController",
+    "AbstractEstimator",
     "AbstractReaching",
     "AbstractReference",
+    "AbstractSampledReaching",
+    "AbstractSensor",
     "AbstractStepRule",
     "AbstractSurface",
     "AdaptiveRate",
     "ArmParams",
     "ArmijoDescent",
     "BandLimitedWhiteNoise",
+    "Chain",
     "ClosedLoop",
     "ComputedTorqueController",
     "Conditions",
     "ConstantRate",
     "ContinuumArm",
+    "DirtyDerivative",
     "ExponentialRate",
+    "ExtendedStateObserver",
     "FastTerminalSurface",
     "FixedStep",
+    "GaoRate",
+    "HighGainObserver",
+    "ImplicitRate",
     "LBFGS",
+    "Lag",
+    "LevantDifferentiator",
     "LevenbergMarquardt",
     "LinearPID",
     "LinearSurface",
@@ -99,10 +135,13 @@ __all__ = [
     "PIDSurface",
     "Plant",
     "PowerRate",
+    "Quantizer",
     "RK4",
     "RKC",
+    "RateLimit",
     "Rodas4",
     "Rodas5P",
+    "Saturation",
     "ScheduledAdam",
     "Sinusoid",
     "SlidingModeController",
@@ -113,6 +152,7 @@ __all__ = [
     "TerminalSurface",
     "TrackingCost",
     "Trajectory",
+    "TrueState",
     "TuneResult",
     "default_solver",
     "default_step",

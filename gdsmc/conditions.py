@@ -1,9 +1,10 @@
 """Monte-Carlo conditions: the one place a robustness sample is drawn.
 
 A `Conditions` says what varies from sample to sample: the plant (perturbed by
-`uncertainty`, or drawn by a user's `sampler`) and the input noise (`noise_level`, relative
-to the input like the paper's "40%"). `Conditions.draw(plant, key, i)` gives sample i from
-`jax.random.fold_in(key, i)` alone. `gdsmc.sweep` and `gdsmc.tune` (through
+`uncertainty`, or drawn by a user's `sampler`), the input noise (`noise_level`, relative
+to the input like the paper's "40%") and the measurement noise (`measurement_std`,
+absolute). `Conditions.draw(plant, key, i)` gives sample i from `jax.random.fold_in(key,
+i)` alone. `gdsmc.sweep` and `gdsmc.tune` (through
 `gdsmc.Objective`) both draw here, so a robust-tuning batch at iteration k is exactly the
 sweep `sweep(..., n=batch, key=fold_in(key, k))`.
 
@@ -26,7 +27,7 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from .disturbances import noise_for_std
 from .dynamics import Plant
-from .params import is_traced
+from .params import as_float_array, is_traced
 from .simulate import relative_noise, simulate
 
 DEFAULT_NOISE_SAMPLE_TIME = 0.005  # s: the noise sample time Ts when none is given
@@ -48,17 +49,24 @@ class Conditions(eqx.Module):
     - `sampler`: optional `key -> plant`, a traceable function (it runs under `vmap`) that
       replaces the built-in perturbation: any distribution of plants a user wants.
     - `noise_std`: the calibrated per-channel noise std; set by `calibrated`, not by hand.
+    - `measurement_std`: None (no measurement noise) or ≥ 0, scalar or one per coordinate:
+      sample i gets band-limited white noise n(t) added to the q the controller measures
+      (`simulate`'s `measurement`), with this absolute std per coordinate (m or rad), its own
+      realisation per sample (a key of its own, independent of the input noise's).
+    - `measurement_sample_time`: the measurement noise's Ts > 0, seconds (default: the
+      input noise's `noise_sample_time`).
 
-    `uncertainty` and `noise_level` are array leaves (0-d), so conditions that differ only
-    in their values run the same compiled programs (a sweep over noise levels compiles its
-    chunk program once). What selects code stays static: whether there is noise at all
-    (`noise_level` None or not), whether the plant is perturbed (`perturbs_plant`: a
-    sampler, or an uncertainty other than 0, fixed at construction; a traced uncertainty
-    counts as perturbed), the sample time and the sampler.
+    `uncertainty`, `noise_level` and `measurement_std` are array leaves, so conditions that
+    differ only in their values run the same compiled programs (a sweep over noise levels
+    compiles its chunk program once). What selects code stays static: whether there is
+    noise at all (`noise_level` or `measurement_std` None or not), whether the plant is
+    perturbed (`perturbs_plant`: a sampler, or an uncertainty other than 0, fixed at
+    construction; a traced uncertainty counts as perturbed), the sample times and the
+    sampler.
 
     Refuses (`ValueError` naming the field and value) an uncertainty outside [0, 1), a
-    negative or non-finite noise level, a non-positive sample time and a sampler that is not
-    callable.
+    negative or non-finite noise level or measurement std, a non-positive sample time and a
+    sampler that is not callable.
     """
 
     uncertainty: Float[Array, ""]
@@ -66,6 +74,8 @@ class Conditions(eqx.Module):
     noise_sample_time: float = eqx.field(static=True)
     sampler: Callable[[PRNGKeyArray], Plant] | None = eqx.field(static=True)
     noise_std: Array | None
+    measurement_std: Array | None
+    measurement_sample_time: float = eqx.field(static=True)
     perturbs_plant: bool = eqx.field(static=True, repr=False)
 
     def __init__(
@@ -75,32 +85,47 @@ class Conditions(eqx.Module):
         noise_sample_time: float = DEFAULT_NOISE_SAMPLE_TIME,
         sampler: Callable[[PRNGKeyArray], Plant] | None = None,
         noise_std: Array | None = None,
+        measurement_std=None,
+        measurement_sample_time: float | None = None,
     ):
         _check_level("uncertainty", uncertainty, "be in [0, 1)", lambda u: 0 <= u < 1)
         if noise_level is not None:
             _check_level("noise_level", noise_level, "be None or >= 0", lambda x: x >= 0)
-        ts = noise_sample_time
-        if isinstance(ts, bool) or not (np.isfinite(float(ts)) and float(ts) > 0):
-            raise ValueError(f"Conditions.noise_sample_time must be > 0, got {ts!r}")
+        _check_std("measurement_std", measurement_std)
+        ts = _check_time("noise_sample_time", noise_sample_time)
+        if measurement_sample_time is not None:
+            ts_measure = _check_time("measurement_sample_time", measurement_sample_time)
+        else:
+            ts_measure = ts
         if sampler is not None and not callable(sampler):
             raise ValueError(f"Conditions.sampler must be a callable key -> plant, got {sampler!r}")
         self.uncertainty = _as_level(uncertainty)
         self.noise_level = None if noise_level is None else _as_level(noise_level)
-        self.noise_sample_time = float(ts)
+        self.noise_sample_time = ts
         self.sampler = sampler
         self.noise_std = noise_std
+        self.measurement_std = None if measurement_std is None else _as_std(measurement_std)
+        self.measurement_sample_time = ts_measure
         traced = is_traced(uncertainty)
         self.perturbs_plant = sampler is not None or traced or float(uncertainty) != 0
 
     @property
     def random(self) -> bool:
-        """Whether samples differ at all (perturbed plants or noise)."""
-        return self.perturbs_plant or self.noise_level is not None
+        """Whether samples differ at all (perturbed plants, input or measurement noise)."""
+        noisy = self.noise_level is not None or self.measurement_std is not None
+        return self.perturbs_plant or noisy
 
     def check(self, plant: Plant, q0) -> None:
-        """Refuse, before any compilation, a plant that cannot be perturbed and a sampler
+        """Refuse, before any compilation, a plant that cannot be perturbed, a sampler
         whose plants have another state dimension than `plant` (shapes only, by
-        `jax.eval_shape`: nothing is compiled)."""
+        `jax.eval_shape`: nothing is compiled) and a `measurement_std` that is neither
+        scalar nor one per coordinate of `q0`."""
+        n = np.shape(q0)[0]
+        if self.measurement_std is not None and self.measurement_std.shape not in ((), (n,)):
+            raise ValueError(
+                f"Conditions.measurement_std must be a scalar or one std per coordinate "
+                f"(shape ({n},)), got shape {self.measurement_std.shape}"
+            )
         if self.sampler is None and self.perturbs_plant:
             if not callable(getattr(plant, "perturbed", None)):
                 raise ValueError(
@@ -141,6 +166,7 @@ class Conditions(eqx.Module):
         Without noise, or already calibrated: unchanged."""
         if self.noise_level is None or self.noise_std is not None:
             return self
+        kwargs = dict(simulate_kwargs)  # the loop's sample_time, named apart from the noise's
         noise = relative_noise(
             plant,
             controller,
@@ -149,7 +175,8 @@ class Conditions(eqx.Module):
             level=self.noise_level,
             sample_time=self.noise_sample_time,
             model=model,
-            **simulate_kwargs,
+            loop_sample_time=kwargs.pop("sample_time", None),
+            **kwargs,
         )
         return eqx.tree_at(lambda c: c.noise_std, self, noise.std, is_leaf=lambda x: x is None)
 
@@ -161,16 +188,26 @@ class Conditions(eqx.Module):
         *,
         model: Plant | None = None,
         disturbance: eqx.Module | None = None,
-    ) -> tuple[Plant, Plant | None, eqx.Module | None]:
-        """Sample i: `(plant_i, model, disturbance_i)` from `fold_in(key, i)` alone.
+        measurement: eqx.Module | None = None,
+        n: int | None = None,
+    ) -> tuple[Plant, Plant | None, eqx.Module | None, eqx.Module | None]:
+        """Sample i: `(plant_i, model, disturbance_i, measurement_i)` from `fold_in(key, i)`
+        alone.
 
         `plant_i` is the perturbed (or sampled) plant, else `plant`; `model` the
         controller's model: the caller's, else the nominal `plant` when `plant_i` is
-        perturbed, else None (the certain case); `disturbance_i` the sample's noise, else
-        the caller's `disturbance`. Traceable: `i` may be a traced index under `vmap`.
+        perturbed, else None (the certain case); `disturbance_i` the sample's input noise,
+        else the caller's `disturbance`; `measurement_i` the sample's measurement noise
+        (a `BandLimitedWhiteNoise` of std `measurement_std` on n coordinates: `n` is needed
+        only for a scalar std), else the caller's `measurement`. Traceable: `i` may be a
+        traced index under `vmap`.
         """
         check_noise_or_disturbance("Conditions.draw", self.noise_level, disturbance)
-        k_plant, k_noise = jax.random.split(jax.random.fold_in(key, i))
+        check_noise_or_measurement("Conditions.draw", self.measurement_std, measurement)
+        k_sample = jax.random.fold_in(key, i)
+        k_plant, k_noise = jax.random.split(k_sample)
+        # a third stream; the plant's and the input noise's keys stay split(k_sample)'s
+        k_measure = jax.random.split(k_sample, 3)[2]
         if self.sampler is not None:
             plant_i = self.sampler(k_plant)
         elif self.perturbs_plant:
@@ -186,7 +223,22 @@ class Conditions(eqx.Module):
                     "call conditions.calibrated(plant, controller, reference, t1) first"
                 )
             disturbance = noise_for_std(self.noise_std, self.noise_sample_time, k_noise)
-        return plant_i, model, disturbance
+        if self.measurement_std is not None:
+            measurement = self._measurement_noise(k_measure, n)
+        return plant_i, model, disturbance, measurement
+
+    def _measurement_noise(self, key: PRNGKeyArray, n: int | None) -> eqx.Module:
+        """The band-limited measurement noise of std `measurement_std` (broadcast to n
+        coordinates when it is a scalar) drawn from `key`."""
+        std = self.measurement_std
+        if std.ndim == 0:
+            if n is None:
+                raise ValueError(
+                    "Conditions.draw: measurement_std is a scalar; pass n, the number of "
+                    "coordinates"
+                )
+            std = jnp.broadcast_to(std, (int(n),))
+        return noise_for_std(std, self.measurement_sample_time, key)
 
     def run(
         self,
@@ -199,12 +251,16 @@ class Conditions(eqx.Module):
         *,
         model: Plant | None = None,
         disturbance: eqx.Module | None = None,
+        measurement: eqx.Module | None = None,
         **simulate_kwargs,
     ):
-        """Sample i's closed loop: `simulate` on `draw(plant, key, i, ...)`'s plant, model
-        and disturbance, with `throw=False` (a failed sample comes back with `ok` False).
-        What `sweep` runs per sample and `Objective` per batch element."""
-        plant_i, model_i, dist_i = self.draw(plant, key, i, model=model, disturbance=disturbance)
+        """Sample i's closed loop: `simulate` on `draw(plant, key, i, ...)`'s plant, model,
+        disturbance and measurement noise, with `throw=False` (a failed sample comes back
+        with `ok` False). What `sweep` runs per sample and `Objective` per batch element."""
+        plant_i, model_i, dist_i, meas_i = self.draw(
+            plant, key, i, model=model, disturbance=disturbance, measurement=measurement,
+            n=reference.q0.shape[0],
+        )  # fmt: skip
         return simulate(
             plant_i,
             controller,
@@ -212,6 +268,7 @@ class Conditions(eqx.Module):
             t1,
             model=model_i,
             disturbance=dist_i,
+            measurement=meas_i,
             throw=False,
             **simulate_kwargs,
         )
@@ -232,6 +289,41 @@ def _check_level(name: str, value, rule: str, inside: Callable[[float], bool]) -
         x = np.nan
     if not (np.isfinite(x) and inside(x)):
         raise ValueError(f"Conditions.{name} must {rule}, got {value!r}")
+
+
+def _check_time(name: str, value) -> float:
+    """`Conditions.<name>` as a float, or a `ValueError` if it is not a finite time > 0."""
+    try:
+        ok = not isinstance(value, bool | str) and np.isfinite(float(value)) and float(value) > 0
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"Conditions.{name} must be > 0, got {value!r}")
+    return float(value)
+
+
+def _check_std(name: str, value) -> None:
+    """Refuse a `Conditions.<name>` that is neither None nor a finite real std ≥ 0, scalar
+    or one per coordinate; a traced value cannot be checked."""
+    if value is None or is_traced(value):
+        return
+    try:
+        v = np.asarray(value, dtype=float) if not isinstance(value, bool | str) else None
+    except (TypeError, ValueError):
+        v = None
+    if v is None or v.ndim > 1 or not np.all(np.isfinite(v) & (v >= 0)):
+        shown = value.tolist() if isinstance(value, np.ndarray | jax.Array) else value
+        raise ValueError(
+            f"Conditions.{name} must be None or >= 0 (a scalar or one per coordinate), "
+            f"got {shown!r}"
+        )
+
+
+def _as_std(value) -> Array:
+    """A std as an array leaf: a concrete scalar weakly typed, as `_as_level` does."""
+    if is_traced(value) or np.ndim(value) > 0:
+        return as_float_array(value)
+    return _as_level(value)
 
 
 def _as_level(value) -> Array:
@@ -260,6 +352,16 @@ def as_conditions(
             "noise_sample_time shorthands, not both"
         )
     return conditions
+
+
+def check_noise_or_measurement(where: str, measurement_std, measurement) -> None:
+    """Refuse a `measurement_std` together with an explicit `measurement` noise (each
+    sample's would replace it)."""
+    if measurement_std is not None and measurement is not None:
+        raise ValueError(
+            f"{where}: a measurement_std and an explicit measurement were both given: "
+            "pass one, not both"
+        )
 
 
 def check_noise_or_disturbance(where: str, noise_level: float | None, disturbance) -> None:

@@ -26,7 +26,13 @@ from jaxtyping import Array, Float, PyTree
 from .dynamics import mass_matrix_and_bias, solve_input
 from .linalg import matvec
 from .params import as_float_array, check_values
-from .reaching import SWITCHINGS, AbstractReaching, ConstantRate, check_choice
+from .reaching import (
+    SWITCHINGS,
+    AbstractReaching,
+    AbstractSampledReaching,
+    ConstantRate,
+    check_choice,
+)
 from .surfaces import AbstractSurface, LinearSurface, PIDSurface, check_coordinates
 
 # The paper's surfaces by their old names (`SlidingModeController(surface="pd" | "pid")`).
@@ -88,7 +94,10 @@ class SlidingModeController(AbstractController):
 
         u = D̂(q) a + biaŝ(q, q̇) + r,       F = B(q)⁻¹ u
 
-    so that, on a perfect model, Ṡ = (∂S/∂ė) D⁻¹ r.
+    so that, on a perfect model, Ṡ = (∂S/∂ė) D⁻¹ r. With `equivalent_control=False`,
+    u = r alone (the model-free SMC many papers and toolboxes use; a discrete-time law such
+    as `ImplicitRate` still reads D̂(q)). A discrete-time law (`AbstractSampledReaching`)
+    gives r = `sampled_force(S, state, D̂(q))` in the sampled loop.
 
     Two ways to build one:
 
@@ -104,11 +113,14 @@ class SlidingModeController(AbstractController):
     - `lam`: λ > 0, the surface slope (1/s); scalar or one per coordinate.
     - `K`: K ≥ 0, the switching gain (N or N m); scalar or one per coordinate.
     - `phi`: φ > 0, the boundary-layer width of the switching function; scalar or per
-      coordinate.
+      coordinate; not needed (None) with `switching="sign"`.
     - `surface`: `"pd"` or `"pid"`.
     - `switching`: `"tanh"` (tanh(S/φ), smooth: what gradients need), `"sat"`
       (clip(S/φ, -1, 1)) or `"sign"` (sgn(S), the discontinuous law; use it with
       `FixedStep` to see chattering).
+
+    **Arguments (both forms):** `equivalent_control`: True (default) for
+    u = D̂ a + biaŝ + r, False for u = r.
 
     `lam`, `K`, `phi` and `switching` read through to `surface.lam`, `reaching.K`,
     `reaching.phi` and `reaching.switching` (the very leaves, so `eqx.tree_at` and `tune`
@@ -117,8 +129,25 @@ class SlidingModeController(AbstractController):
 
     surface: AbstractSurface
     reaching: AbstractReaching
+    equivalent_control: bool = eqx.field(static=True)
 
-    def __init__(self, lam=None, K=None, phi=None, surface="pd", switching=None, *, reaching=None):
+    def __init__(
+        self,
+        lam=None,
+        K=None,
+        phi=None,
+        surface="pd",
+        switching=None,
+        *,
+        reaching=None,
+        equivalent_control: bool = True,
+    ):
+        if not isinstance(equivalent_control, bool):
+            raise ValueError(
+                "SlidingModeController.equivalent_control must be True or False, got "
+                f"{equivalent_control!r}"
+            )
+        self.equivalent_control = equivalent_control
         if isinstance(surface, AbstractSurface) or reaching is not None:
             given = {"lam": lam, "K": K, "phi": phi, "switching": switching}
             mixed = [k for k, v in given.items() if v is not None]
@@ -146,8 +175,11 @@ class SlidingModeController(AbstractController):
             ("K", K, "nonneg"),
             ("phi", phi, "positive"),
         ):
+            if value is None and name == "phi" and switching == "sign":
+                continue  # sgn(S) has no boundary layer
             if value is None:
-                raise ValueError(f"SlidingModeController.{name} is required (got None)")
+                why = "; only switching='sign' needs no phi" if name == "phi" else ""
+                raise ValueError(f"SlidingModeController.{name} is required (got None{why})")
             check_values("SlidingModeController", name, as_float_array(value), **{sign: True})
         self.surface = SURFACES[surface](lam)
         self.reaching = ConstantRate(K, phi, switching)
@@ -174,11 +206,17 @@ class SlidingModeController(AbstractController):
         return self.surface.value(e, qd - qd_d, _z(z, e))
 
     def generalized_force(self, model, q, qd, q_d, qd_d, qdd_d, z=None, state=()):
-        """u = D̂(q) a + biaŝ(q, q̇) + r."""
+        """u = D̂(q) a + biaŝ(q, q̇) + r (u = r without the equivalent control)."""
+        S = self.sliding_surface(q, qd, q_d, qd_d, z)
+        D, bias = mass_matrix_and_bias(model, q, qd)  # unused parts are compiled away
+        if isinstance(self.reaching, AbstractSampledReaching):
+            r = self.reaching.sampled_force(S, state, D)
+        else:
+            r = self.reaching.force(S, state)
+        if not self.equivalent_control:
+            return r
         e, ed = q - q_d, qd - qd_d
         a = self.surface.acceleration(e, ed, _z(z, e), qdd_d)
-        r = self.reaching.force(self.sliding_surface(q, qd, q_d, qd_d, z), state)
-        D, bias = mass_matrix_and_bias(model, q, qd)
         return matvec(D, a) + bias + r
 
     def init_state(self, n):

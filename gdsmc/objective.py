@@ -37,7 +37,7 @@ from jax.flatten_util import ravel_pytree
 from jaxtyping import PRNGKeyArray
 
 from . import programs
-from .conditions import Conditions, check_noise_or_disturbance
+from .conditions import Conditions, check_noise_or_disturbance, check_noise_or_measurement
 from .cost import TrackingCost
 from .dynamics import Plant
 from .parallel import check_workers, default_workers, thread_map
@@ -441,6 +441,8 @@ class Objective:
         )  # fmt: skip
         conditions.check(plant, reference.q0)
         check_noise_or_disturbance(where, conditions.noise_level, disturbance)
+        measurement = simulate_kwargs.get("measurement")
+        check_noise_or_measurement(where, conditions.measurement_std, measurement)
         self.workers = default_workers() if workers is None else check_workers(where, workers)
         self.fd_step = float(fd_step)
         controller = _broadcast(controller, tunable, reference.q0.shape[0])

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray, PyTree
 
-from . import programs
+from . import programs, reaching
 from .controllers import AbstractController
 from .disturbances import BandLimitedWhiteNoise, noise_for_std
 from .dynamics import Plant, forward_dynamics, solve_input
@@ -303,6 +303,17 @@ class Trajectory(eqx.Module):
     = q + n - q_d, the error it measured (equal to `e` without measurement noise). z is
     the controller's integral of it, z = ∫ e_measured dt.
 
+    The loop's hardware (`simulate`'s `actuator`, `sensor`, `estimator`): `F_applied`
+    (T, m) the actuator's output, the inputs the plant receives (`F` without an
+    actuator); `q_hat`, `qd_hat` (T, n) the estimate the controller used (the measured
+    q and the true q̇ without an estimator), `d_hat` (T, n) its disturbance estimate
+    (zeros for none); `estimator_state`, `actuator_state` their states (pytrees, each
+    leaf with a leading T axis; `()` for none). In the sampled loop (`sample_time`) `F`,
+    `u`, `S`, `e_measured`, `z`, `controller_state`, `q_hat`, `qd_hat`, `d_hat` (and a
+    discrete estimator's state) are the values held over the sample interval that
+    contains t (at a sample time t_k: those computed at t_k); q, q̇, `e`, `F_applied`
+    and the continuous states are those at t.
+
     `ok`: the solve succeeded and every saved value is finite;
     `admissible`: False when the run was stopped because the plant left its `admissible`
     set (always True for a plant without one); `result` the diffrax result; `stats` the
@@ -323,6 +334,12 @@ class Trajectory(eqx.Module):
     result: diffrax.RESULTS
     stats: dict
     controller_state: PyTree = ()
+    F_applied: Float[Array, "T m"] | None = None
+    q_hat: Float[Array, "T n"] | None = None
+    qd_hat: Float[Array, "T n"] | None = None
+    d_hat: Float[Array, "T n"] | None = None
+    estimator_state: PyTree = ()
+    actuator_state: PyTree = ()
 
 
 class ClosedLoop(eqx.Module):
@@ -345,14 +362,23 @@ class ClosedLoop(eqx.Module):
         if noise is None and self.measurement is not None:
             noise = self.measurement(t)
         q_meas = q if noise is None else q + noise
+        return self.control(t, q_meas, qd, z, x)
+
+    def control(self, t, q, qd, z, x, d=None):
+        """(F, u, S, e, ẋ): the law at time t on the state the controller sees, q and q̇
+        (measured or estimated), with the integral z and its own state x; `d` a
+        disturbance estimate (generalized forces) subtracted from u before it is mapped to
+        the actuators. e = q - q_d, the error it sees."""
         q_d, qd_d, qdd_d = self.reference(t)
         c = self.controller
         m = self.plant if self.model is None else self.model
-        u = c.generalized_force(m, q_meas, qd, q_d, qd_d, qdd_d, z, x)
-        F = solve_input(m, q_meas, u)
-        S = c.sliding_surface(q_meas, qd, q_d, qd_d, z)
-        dx = c.state_derivative(q_meas, qd, q_d, qd_d, z, x)
-        return F, u, S, q_meas - q_d, dx
+        u = c.generalized_force(m, q, qd, q_d, qd_d, qdd_d, z, x)
+        if d is not None:
+            u = u - d
+        F = solve_input(m, q, u)
+        S = c.sliding_surface(q, qd, q_d, qd_d, z)
+        dx = c.state_derivative(q, qd, q_d, qd_d, z, x)
+        return F, u, S, q - q_d, dx
 
     def __call__(self, t, y, args):
         # A nested jit: diffrax and lineax re-trace the vector field many times (each
@@ -426,24 +452,42 @@ def _outputs(loop: ClosedLoop, ts, ys):
     return F, u, S, ys[0] - q_d, e_measured
 
 
-@eqx.filter_jit
-def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint, substeps):
+def pid_controller(rtol, atol, jumps, dtype) -> diffrax.AbstractStepSizeController:
+    """The adaptive solves' step-size controller: PI at `rtol`, `atol`, its steps clipped
+    to land on the times `jumps` (a list, possibly empty) where an input jumps.
+
+    A PI step-size controller: on this stiff loop, where the step sits near the explicit
+    solver's stability limit or the implicit one's Newton limit, the default I-controller
+    oscillates and rejects 13-16% of steps; PI (Hairer's 0.4/0.3) rejects 3-7% at equal
+    or lower cost (measured on the default step test, with and without noise)."""
+    controller = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3)
+    if jumps:
+        jump_ts = jnp.asarray(jumps, dtype=dtype)
+        controller = diffrax.ClipStepSizeController(controller, jump_ts=jump_ts)
+    return controller
+
+
+def _stepping(loop, solver, dtype, t1, rtol, atol, max_steps, substeps):
+    """(method, dt0, args, step-size controller, max_steps) of the solve of `loop` over
+    [0, t1] by `solver` (a `FixedStep` passes the loop as args: its steps read the law)."""
     if isinstance(solver, FixedStep):
         ode_solver, dt0, args = _fixed_solver(solver, substeps), solver.dt * substeps, loop
-        controller = diffrax.ConstantStepSize()
-        max_steps = _fixed_max_steps(solver, substeps, t1)
-    else:
-        ode_solver, dt0, args = solver, None, None
-        # A PI step-size controller: on this stiff loop, where the step sits near the
-        # explicit solver's stability limit or the implicit one's Newton limit, the default
-        # I-controller oscillates and rejects 13-16% of steps; PI (Hairer's 0.4/0.3) rejects
-        # 3-7% at equal or lower cost (measured on the default step test, with and without
-        # noise).
-        controller = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3)
-        jumps = _jump_ts(loop, t1)  # a fixed step holds sampled noise instead
-        if jumps:
-            jump_ts = jnp.asarray(jumps, dtype=ts.dtype)
-            controller = diffrax.ClipStepSizeController(controller, jump_ts=jump_ts)
+        return (
+            ode_solver,
+            dt0,
+            args,
+            diffrax.ConstantStepSize(),
+            _fixed_max_steps(solver, substeps, t1),
+        )
+    # a fixed step holds sampled noise instead of landing on its jumps
+    return solver, None, None, pid_controller(rtol, atol, _jump_ts(loop, t1), dtype), max_steps
+
+
+@eqx.filter_jit
+def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint, substeps):
+    ode_solver, dt0, args, controller, max_steps = _stepping(
+        loop, solver, ts.dtype, t1, rtol, atol, max_steps, substeps
+    )
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(loop),
         ode_solver,
@@ -471,17 +515,41 @@ def _solve(loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint,
         k: sol.stats[k] * substeps
         for k in ("num_steps", "num_accepted_steps", "num_rejected_steps")
     }
+    q_hat = q if loop.measurement is None else q + jax.vmap(loop.measurement)(sol.ts)
     return Trajectory(
-        sol.ts, q, qd, z, F, u, S, e, e_measured, ok, admissible, sol.result, stats, x
-    )
+        sol.ts, q, qd, z, F, u, S, e, e_measured, ok, admissible, sol.result, stats, x,
+        F_applied=F, q_hat=q_hat, qd_hat=qd, d_hat=jnp.zeros_like(q),
+    )  # fmt: skip
 
 
-def _trajectory_tree(x0):
-    """The tree structure of `_solve`'s output for a controller state like `x0`."""
+def _trajectory_tree(x0, estimator_state=(), actuator_state=()):
+    """The tree structure of a solve's output for a controller state like `x0` (and the
+    sampled loop's estimator and actuator states)."""
     z = np.zeros(())
     stats = dict.fromkeys(("num_steps", "num_accepted_steps", "num_rejected_steps"), z)
     return jax.tree.structure(
-        Trajectory(z, z, z, z, z, z, z, z, z, z, z, diffrax.RESULTS.successful, stats, x0)
+        Trajectory(
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            diffrax.RESULTS.successful,
+            stats,
+            x0,
+            z,
+            z,
+            z,
+            z,
+            estimator_state,
+            actuator_state,
+        )  # fmt: skip
     )
 
 
@@ -547,6 +615,12 @@ def check_closed_loop(
     q0: Float[Array, " n"] | None = None,
     ts: Float[Array, " T"] | None = None,
     solver: diffrax.AbstractSolver | FixedStep | None = None,
+    sample_time: float | None = None,
+    delay: float = 0.0,
+    actuator: eqx.Module | None = None,
+    sensor: eqx.Module | None = None,
+    estimator: eqx.Module | None = None,
+    qd0: Float[Array, " n"] | None = None,
     **options,
 ) -> None:
     """Refuse a closed loop that `simulate` cannot run, before anything is traced: a
@@ -559,7 +633,11 @@ def check_closed_loop(
     reference, model, disturbance or measurement of another dimension than the plant's n
     (the size of its mass matrix), an input matrix that is not n x n (every controller
     solves B(q) F = u for the actuator inputs), and controller parameters that are
-    neither scalar nor one per coordinate (`controller.init_state(n)`).
+    neither scalar nor one per coordinate (`controller.init_state(n)`). The digital loop's
+    (`gdsmc.digital.check_digital`): T ≤ 0, a delay outside [0, T], t1 not a whole number
+    of samples, a `FixedStep` dt that does not divide T and the delay, and without
+    `sample_time` a delay or a stage or law that runs once per sample; a non-finite qd0,
+    and stage parameters neither scalar nor one per coordinate (`check(n)`).
 
     **Arguments:** `where`, then `simulate`'s arguments (`options`: its other keywords,
     not checked here). Tracers pass the value checks (their values are unknown at trace
@@ -576,10 +654,17 @@ def check_closed_loop(
                     f"{where}: FixedStep.dt={solver.dt} must divide the {name}'s "
                     f"sample_time={signal.sample_time} (a step must not straddle a jump)"
                 )
+    from . import digital  # it builds on this module
+
+    digital.check_digital(
+        where, t1, solver, controller, sample_time, delay, actuator, sensor, estimator
+    )
     q = reference.q0 if q0 is None else jnp.asarray(q0)
-    if not is_traced(q) and not np.all(np.isfinite(np.asarray(q))):
-        raise ValueError(f"{where}: q0 must be finite, got {np.asarray(q).tolist()}")
-    loop = (plant, controller, reference, model, disturbance, measurement, q, q0 is None)
+    for name, value in (("q0", q), ("qd0", qd0)):
+        if value is not None and not is_traced(value) and not np.all(np.isfinite(value)):
+            raise ValueError(f"{where}: {name} must be finite, got {np.asarray(value).tolist()}")
+    stages = (actuator, sensor, estimator, None if qd0 is None else jnp.shape(qd0))
+    loop = (plant, controller, reference, model, disturbance, measurement, q, q0 is None, stages)
     key = _signature(loop)
     if key is None or key not in _shapes_passed:
         _check_loop_shapes(where, *loop)
@@ -607,13 +692,20 @@ def _signature(tree):
 
 
 def _check_loop_shapes(
-    where, plant, controller, reference, model, disturbance, measurement, q, q0_is_reference
-) -> None:
+    where, plant, controller, reference, model, disturbance, measurement, q, q0_is_reference,
+    stages,
+) -> None:  # fmt: skip
     """`check_closed_loop`'s shape checks (shapes only: nothing is compiled)."""
+    from . import digital
+
     n = _plant_dimension(where, plant, q)
     shapes = {"reference.q0": jnp.shape(reference.q0)}
     if not q0_is_reference:
         shapes["q0"] = q.shape
+    *modules, qd0_shape = stages
+    if qd0_shape is not None:
+        shapes["qd0"] = qd0_shape
+    digital.check_stages(where, n, *modules)
     signals = {"disturbance": disturbance, "measurement": measurement}
     _check_shapes(where, plant, n, reference, shapes, signals)
     for role, p in (("plant", plant), ("model", model)):
@@ -726,8 +818,14 @@ def simulate(
     divergence: float = DEFAULT_DIVERGENCE,
     adjoint: diffrax.AbstractAdjoint | None = None,
     throw: bool = True,
+    sample_time: float | None = None,
+    delay: float = 0.0,
+    actuator: eqx.Module | None = None,
+    sensor: eqx.Module | None = None,
+    estimator: eqx.Module | None = None,
+    qd0: Float[Array, " n"] | None = None,
 ) -> Trajectory:
-    """Integrate the closed loop from rest at `q0` over [0, t1].
+    """Integrate the closed loop from `q0` (at rest, or at velocity `qd0`) over [0, t1].
 
     **Arguments:**
     - `plant`: the true system (a `Plant`: `ContinuumArm` or your own).
@@ -739,8 +837,8 @@ def simulate(
     - `disturbance`: d(t), added to the generalized forces at the plant input, e.g.
       `BandLimitedWhiteNoise` or `relative_noise(...)`.
     - `measurement`: n(t), added to the q the controller sees.
-    - `q0`: the initial configuration (at rest, z = 0, the controller's state
-      `controller.init_state(n)`); default `reference.q0`.
+    - `q0`: the initial configuration (at rest unless `qd0` is given, z = 0, the
+      controller's state `controller.init_state(n)`); default `reference.q0`.
     - `ts`: the save grid in [0, t1]; default 1001 uniform points (for `FixedStep`, every
       step).
     - `solver`: a diffrax solver (adaptive, with a PID step-size controller at `rtol`,
@@ -759,17 +857,39 @@ def simulate(
       `RecursiveCheckpointAdjoint` (reverse mode); `diffrax.ForwardMode()` for `jax.jacfwd`.
     - `throw`: if True (default) a failed solve raises `RuntimeError` saying what failed
       and when; if False it comes back with `ok == False`.
+    - `sample_time`: T (seconds), the digital loop (`gdsmc.digital`): the controller (and
+      a discrete estimator) runs at t_k = kT, its command held until the next sample,
+      its own state and z updated by forward Euler; t1 must be a whole number of
+      samples. Each interval is one solve (`solver`'s steps never straddle a sample;
+      `max_steps` is per solve; a `FixedStep`'s dt must divide T and the delay, and its
+      steps integrate the plant under the held command: its `hold` plays no part).
+      Default solver `gdsmc.digital.default_solver()`, default `ts` every j-th sample
+      time (`gdsmc.digital.default_ts`). None: the continuous law.
+    - `delay`: τ in [0, T], the command computed at t_k reaches the actuator at t_k + τ
+      (τ = T: the classic one-sample delay). Needs `sample_time`.
+    - `actuator`: a `gdsmc.actuators` stage (or `Chain`) between the command and the
+      plant (`Trajectory.F_applied`).
+    - `sensor`: a `gdsmc.sensors` sensor on the measured q + n(t) (e.g. `Quantizer`).
+    - `estimator`: a `gdsmc.estimators` estimator of what the controller sees (q̂, q̂̇
+      and a disturbance d̂ it subtracts); default the measured q with the true q̇.
+    - `qd0`: the initial velocity (default zeros).
 
     **Returns:** a `Trajectory`.
     """
     check_closed_loop(
         "simulate", plant, controller, reference, t1, model=model, disturbance=disturbance,
-        measurement=measurement, q0=q0, ts=ts, solver=solver,
+        measurement=measurement, q0=q0, ts=ts, solver=solver, sample_time=sample_time,
+        delay=delay, actuator=actuator, sensor=sensor, estimator=estimator, qd0=qd0,
     )  # fmt: skip
+    from . import digital  # it builds on this module
+
     t1 = float(t1)
+    noisy = disturbance is not None or measurement is not None
     if solver is None:
-        solver = default_solver(noisy=disturbance is not None or measurement is not None)
-    if ts is None:
+        solver = default_solver(noisy) if sample_time is None else digital.default_solver(noisy)
+    if ts is None and sample_time is not None:
+        ts = digital.default_ts(t1, float(sample_time))
+    elif ts is None:
         num = (
             int(round(t1 / solver.dt)) + 1 if isinstance(solver, FixedStep) else DEFAULT_SAVE_POINTS
         )
@@ -779,16 +899,24 @@ def simulate(
     if not isinstance(solver, FixedStep) and not any(map(is_traced, (rtol, atol, q0))):
         check_precision(dtype, rtol, atol, float(np.max(np.abs(np.asarray(q0)), initial=1.0)))
     ts = jnp.asarray(ts, dtype=dtype)
+    if sample_time is not None:
+        controller = reaching.bind_sample_time(controller, float(sample_time))
     x0 = jax.tree.map(lambda a: jnp.asarray(a, dtype), controller.init_state(q0.shape[0]))
-    y0 = _pack(q0, jnp.zeros_like(q0), jnp.zeros_like(q0), x0)
+    qd0 = jnp.zeros_like(q0) if qd0 is None else jnp.asarray(qd0, dtype)
     loop = ClosedLoop(plant, controller, reference, model, disturbance, measurement)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     substeps = 1
-    if isinstance(solver, FixedStep):
+    if isinstance(solver, FixedStep) and sample_time is None:
         substeps = _substeps(solver, ts, t1, (disturbance, measurement))
         adjoint = _fixed_adjoint(adjoint, _fixed_max_steps(solver, substeps, t1))
-    args = (loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint, substeps)
-    traj = programs.call(_solve, args, lambda: _trajectory_tree(x0), "simulate")
+    if sample_time is not None or any(m is not None for m in (actuator, sensor, estimator)):
+        stages = (actuator, sensor, estimator)
+        integration = (solver, rtol, atol, max_steps, divergence, adjoint, substeps)
+        traj = digital.solve(loop, stages, sample_time, delay, q0, qd0, x0, ts, t1, integration)
+    else:
+        y0 = _pack(q0, qd0, jnp.zeros_like(q0), x0)
+        args = (loop, y0, ts, t1, solver, rtol, atol, max_steps, divergence, adjoint, substeps)
+        traj = programs.call(_solve, args, lambda: _trajectory_tree(x0), "simulate")
     if throw:
         traj = _raise_if_failed(traj, max_steps, divergence)
     return traj
@@ -839,6 +967,8 @@ def relative_noise(
     level: float = 0.4,
     sample_time: float = 0.005,
     key: PRNGKeyArray | None = None,
+    *,
+    loop_sample_time: float | None = None,
     **simulate_kwargs,
 ) -> BandLimitedWhiteNoise:
     """The paper's disturbance, "40% relative to the input signal amplitude", made precise.
@@ -853,10 +983,14 @@ def relative_noise(
     with at most 0.5 ms spacing and at least 1001 points (on the arm's step test the
     integral is then within 5e-5 of a 30001-point one, the solver's own interpolation
     accuracy at rtol 1e-6; at 1001 points over 3 s it is 1.5e-3 off: u's boundary-layer
-    transient is a few ms long), or every step under `FixedStep`.
+    transient is a few ms long), or every step under `FixedStep`. In the digital loop
+    (`loop_sample_time`) u is held between samples and the integral is its exact sum
+    over the samples.
 
     **Arguments:** the closed loop as for `simulate` (extra keywords go to it), `level`
-    (0.4 in the paper), `sample_time` (Ts, seconds), `key` (default `jax.random.key(0)`).
+    (0.4 in the paper), `sample_time` (the noise's Ts, seconds), `key` (default
+    `jax.random.key(0)`), `loop_sample_time` (the controller's: `simulate`'s
+    `sample_time`, named apart from the noise's).
 
     **Returns:** a `BandLimitedWhiteNoise` with power = (level × RMS(u_i))² × Ts.
     """
@@ -864,6 +998,12 @@ def relative_noise(
         raise ValueError(f"relative_noise: level must be >= 0, got {level}")
     key = jax.random.key(0) if key is None else key
     kwargs = {k: v for k, v in simulate_kwargs.items() if k != "ts"}
+    if loop_sample_time is not None:
+        T = float(loop_sample_time)
+        ts = np.arange(int(round(float(t1) / T)) + 1) * T  # every sample
+        traj = simulate(plant, controller, reference, t1, ts=ts, sample_time=T, **kwargs)
+        integral = jnp.sum(traj.u[:-1] ** 2, axis=0) * T  # u_k held over [t_k, t_k+1)
+        return noise_for_std(level * jnp.sqrt(integral / t1), sample_time, key)
     ts = None  # FixedStep: every step
     if not isinstance(kwargs.get("solver"), FixedStep):
         ts = np.linspace(0.0, t1, max(DEFAULT_SAVE_POINTS, int(np.ceil(t1 / 5e-4)) + 1))

@@ -33,7 +33,7 @@ from jax.sharding import PartitionSpec as P
 from jaxtyping import PRNGKeyArray
 
 from . import metrics as metrics_lib
-from .conditions import Conditions, as_conditions
+from .conditions import Conditions, as_conditions, check_noise_or_measurement
 from .controllers import AbstractController
 from .cost import TrackingCost
 from .dynamics import Plant
@@ -206,7 +206,9 @@ def sweep(
       std = level × RMS of u in the nominal undisturbed loop, `relative_noise`) and
       `noise_sample_time` (default 0.005 s) build one. With a perturbed plant the
       controller's model is the nominal `plant` (the paper's partly uncertain arm) unless
-      `model` is given.
+      `model` is given. `Conditions(measurement_std=...)` gives each sample its own
+      measurement noise; a `measurement=` among the extra keywords is one realisation that
+      every sample shares.
     - `chunk`: samples per compiled batch (default 128, or fewer so that every worker
       gets one; rounded up to a multiple of the device count): memory is O(chunk), not
       O(n). A later sweep of the same structure (another controller of the same laws
@@ -238,6 +240,8 @@ def sweep(
     conditions = as_conditions("sweep", conditions, uncertainty, noise_level, noise_sample_time)
     check_closed_loop("sweep", plant, controller, reference, t1, model=model, **simulate_kwargs)
     conditions.check(plant, reference.q0)
+    measurement = simulate_kwargs.get("measurement")
+    check_noise_or_measurement("sweep", conditions.measurement_std, measurement)
     if chunk is not None and int(chunk) < 1:
         raise ValueError(f"sweep: chunk must be >= 1, got {chunk}")
     if workers is not None:

@@ -81,7 +81,7 @@ def sampler(key):
 def test_draw_is_fold_in_of_the_key_and_keeps_the_nominal_model():
     key = jax.random.key(3)
     cond = gdsmc.Conditions(uncertainty=0.2)
-    plant, model, dist = cond.draw(CARTS, key, 5)
+    plant, model, dist, meas = cond.draw(CARTS, key, 5)
     # the perturbation comes from fold_in(key, 5) alone
     again = cond.draw(CARTS, jax.random.fold_in(key, 5), 0)[0]
     expected = CARTS.perturbed(jax.random.split(jax.random.fold_in(key, 5))[0], 0.2)
@@ -90,12 +90,12 @@ def test_draw_is_fold_in_of_the_key_and_keeps_the_nominal_model():
     ratio = np.asarray(plant.m / CARTS.m)
     assert np.all((ratio >= 0.8) & (ratio <= 1.2)) and not np.allclose(ratio, 1)
     # perturbed: the controller's model is the nominal plant; no noise, no disturbance
-    assert model is CARTS and dist is None
+    assert model is CARTS and dist is None and meas is None
     # an explicit model wins; no perturbation: the certain case (None)
     assert cond.draw(CARTS, key, 0, model="given")[1] == "given"
-    assert gdsmc.Conditions().draw(CARTS, key, 0) == (CARTS, None, None)
+    assert gdsmc.Conditions().draw(CARTS, key, 0) == (CARTS, None, None, None)
     # a sampler replaces the built-in perturbation, and the model is the nominal plant
-    p, m, _ = gdsmc.Conditions(sampler=sampler).draw(CARTS, key, 1)
+    p, m, _, _ = gdsmc.Conditions(sampler=sampler).draw(CARTS, key, 1)
     np.testing.assert_array_equal(p.k, CARTS.k)
     assert not np.array_equal(p.m, CARTS.m) and m is CARTS
 
@@ -111,6 +111,69 @@ def test_noise_needs_calibration_then_differs_per_sample():
     assert not np.array_equal(d0(0.0123), d1(0.0123))
     with pytest.raises(ValueError, match="not both"):
         cal.draw(CARTS, jax.random.key(0), 0, disturbance=d0)
+
+
+MEASUREMENT_STD = np.array([0.01, 0.002])
+
+
+def test_measurement_noise_is_drawn_per_sample_with_its_std():
+    """Sample i's measurement noise: band-limited white noise with the given absolute std
+    per coordinate (4000 held samples: the std within 5%, the mean within 4 standard
+    errors), held for `measurement_sample_time`, the same for the same key and sample,
+    uncorrelated across samples, coordinates and with the input noise; adding it leaves
+    the sample's plant and input noise as they were."""
+    key, ts_m = jax.random.key(7), 1e-3
+    base = gdsmc.Conditions(uncertainty=0.2, noise_level=0.4, noise_std=jnp.array([0.3, 0.2]))
+    cond = gdsmc.Conditions(
+        uncertainty=0.2, noise_level=0.4, noise_std=jnp.array([0.3, 0.2]),
+        measurement_std=MEASUREMENT_STD, measurement_sample_time=ts_m,
+    )  # fmt: skip
+    assert cond.random and gdsmc.Conditions(measurement_std=0.1).random
+    t = (np.arange(4000) + 0.5) * ts_m
+
+    def values(noise):
+        return np.asarray(jax.vmap(noise)(jnp.asarray(t)))
+
+    p0, _, d0, m0 = cond.draw(CARTS, key, 0)
+    np.testing.assert_array_equal(p0.m, base.draw(CARTS, key, 0)[0].m)
+    np.testing.assert_array_equal(values(d0), values(base.draw(CARTS, key, 0)[2]))
+    n0, n1 = values(m0), values(cond.draw(CARTS, key, 1)[3])
+    np.testing.assert_array_equal(n0, values(cond.draw(CARTS, key, 0)[3]))  # same key
+    np.testing.assert_allclose(n0.std(axis=0), MEASUREMENT_STD, rtol=0.05)
+    assert np.all(np.abs(n0.mean(axis=0)) < 4 * MEASUREMENT_STD / np.sqrt(len(t)))
+    held = np.asarray(jax.vmap(m0)(jnp.asarray(t + 0.45 * ts_m)))
+    np.testing.assert_array_equal(held, n0)  # one value per measurement sample time
+    white = [n0[:, 0], n0[:, 1], n1[:, 0], values(d0)[:, 0]]
+    corr = np.corrcoef(white)
+    assert np.all(np.abs(corr[np.triu_indices(4, 1)]) < 0.1), corr
+    # a scalar std needs n; the sample time defaults to the input noise's
+    scalar = gdsmc.Conditions(noise_sample_time=0.01, measurement_std=0.05)
+    assert scalar.measurement_sample_time == 0.01
+    with pytest.raises(ValueError, match="measurement_std is a scalar; pass n"):
+        scalar.draw(CARTS, key, 0)
+    m = scalar.draw(CARTS, key, 0, n=2)[3]
+    assert m.sample_time == 0.01
+    np.testing.assert_allclose(m.std, [0.05, 0.05])
+
+
+def test_measurement_noise_and_an_explicit_measurement_are_not_both_given():
+    """Conditions' measurement noise with an explicit `measurement` is refused by
+    Conditions.draw, sweep and Objective (before compiling), and a std of the wrong shape
+    by sweep."""
+    cond = gdsmc.Conditions(measurement_std=MEASUREMENT_STD)
+    noise = gdsmc.noise_for_std(jnp.array([0.01, 0.01]), 0.01, jax.random.key(1))
+    words = "a measurement_std and an explicit measurement were both given: pass one, not both"
+    with pytest.raises(ValueError, match=f"^Conditions.draw: {words}$"):
+        cond.draw(CARTS, jax.random.key(0), 0, measurement=noise)
+    with pytest.raises(ValueError, match=f"^sweep: {words}$"):
+        gdsmc.sweep(
+            CARTS, CTRL, REF, T1, n=2, key=jax.random.key(0), conditions=cond, measurement=noise
+        )
+    with pytest.raises(ValueError, match=f"^Objective: {words}$"):
+        gdsmc.Objective(CARTS, CTRL, REF, T1, conditions=cond, measurement=noise)
+    three = gdsmc.Conditions(measurement_std=np.array([0.1, 0.1, 0.1]))
+    with pytest.raises(ValueError, match=r"measurement_std must be a scalar or one std per"):
+        gdsmc.sweep(CARTS, CTRL, REF, T1, n=2, key=jax.random.key(0), conditions=three)
 
 
 def test_levels_are_array_leaves_and_only_kinds_are_static():
@@ -143,6 +206,12 @@ def test_levels_are_array_leaves_and_only_kinds_are_static():
         (dict(noise_level=float("nan")), "Conditions.noise_level must be None or >= 0, got nan"),
         (dict(noise_sample_time=0.0), "Conditions.noise_sample_time must be > 0, got 0.0"),
         (dict(sampler=3), "Conditions.sampler must be a callable key -> plant, got 3"),
+        (dict(measurement_std=-0.1), r"Conditions.measurement_std must be None or >= 0 .*-0.1"),
+        (dict(measurement_std=[0.1, np.nan]), r"Conditions.measurement_std must be None or"),
+        (dict(measurement_std="0.1"), r"Conditions.measurement_std must be None or .*'0.1'"),
+        (dict(measurement_std=[[0.1]]), r"Conditions.measurement_std must be None or >= 0"),
+        (dict(measurement_sample_time=0.0), "Conditions.measurement_sample_time must be > 0"),
+        (dict(measurement_sample_time="1"), "Conditions.measurement_sample_time must be > 0"),
     ],
 )
 def test_conditions_bad_input(kwargs, match):
@@ -214,6 +283,41 @@ def test_objective_refuses_a_non_positive_gain():
     zero_k = gdsmc.SlidingModeController(lam=4.0, K=jnp.array([2.0, 0.0]), phi=0.05)
     with pytest.raises(ValueError, match=r"'K' must be > 0 to tune in log space, got \[2.0, 0.0\]"):
         gdsmc.Objective(CARTS, zero_k, REF, T1)
+
+
+@pytest.fixture(scope="module")
+def measured_sweep():
+    """Two samples that differ only by their measurement noise; two samples with one
+    explicit measurement noise (sample 1's) shared by both; sample 1 run by hand."""
+    key = jax.random.key(5)
+    cond = gdsmc.Conditions(measurement_std=MEASUREMENT_STD)
+    drawn = gdsmc.sweep(CARTS, CTRL, REF, T1, n=2, key=key, conditions=cond, workers=1, **KW)
+    noise = cond.draw(CARTS, key, 1)[3]
+    shared = gdsmc.sweep(CARTS, CTRL, REF, T1, n=2, key=key, measurement=noise, workers=1, **KW)
+    by_hand = gdsmc.simulate(CARTS, CTRL, REF, T1, measurement=noise, **KW)
+    return noise, drawn, shared, by_hand
+
+
+def test_sweep_draws_each_samples_measurement_noise(measured_sweep):
+    """Nothing but the measurement noise varies, and the samples differ: sample 1 is
+    `simulate` under the noise `Conditions.draw` gives it, run by hand (whose measured
+    error is e + n(t) at the saved times)."""
+    noise, drawn, _, traj = measured_sweep
+    assert np.all(drawn.ok)
+    cost = drawn.metrics["cost"]
+    assert abs(cost[0] - cost[1]) > 1e-3 * cost[0]
+    np.testing.assert_allclose(traj.e_measured - traj.e, jax.vmap(noise)(TS), atol=1e-14)
+    np.testing.assert_allclose(cost[1], float(gdsmc.TrackingCost()(traj, REF)), rtol=1e-9)
+
+
+def test_sweep_with_an_explicit_measurement_shares_it(measured_sweep):
+    """An explicit `measurement=` is one realisation that every sample sees: both samples
+    are the run by hand under it."""
+    _, _, shared, traj = measured_sweep
+    assert np.all(shared.ok)
+    np.testing.assert_allclose(
+        shared.metrics["cost"], float(gdsmc.TrackingCost()(traj, REF)), rtol=1e-9
+    )
 
 
 # --- the noise calibration, whatever the save grid ------------------------------------------
