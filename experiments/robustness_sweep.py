@@ -13,7 +13,6 @@ results.md and box plots of RMS error and overshoot.
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
 
 import common
@@ -113,10 +112,12 @@ def resolve(cfg: Config) -> Config:
 
 
 def host_devices(cfg: Config):
-    """One XLA host device per core (`devices`): must precede JAX's backend start-up."""
+    """One host device per core (`devices`, JAX's `jax_num_cpu_devices`): must precede
+    JAX's backend start-up."""
     if cfg.devices:
-        flags = os.environ.get("XLA_FLAGS", "")
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={cfg.devices}"
+        import jax
+
+        jax.config.update("jax_num_cpu_devices", cfg.devices)
 
 
 def run(cfg: Config) -> dict:

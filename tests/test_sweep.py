@@ -3,7 +3,6 @@
 import functools
 import importlib
 import json
-import os
 import pathlib
 import subprocess
 import sys
@@ -293,6 +292,7 @@ CHILD = """
 import json, sys
 import jax
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_num_cpu_devices", 2)  # before the backend starts
 sys.path.insert(0, {tests!r})
 import test_sweep as t
 assert len(jax.devices()) == 2, jax.devices()
@@ -302,14 +302,11 @@ print(json.dumps({{"ok": r.ok.tolist(), **{{k: v.tolist() for k, v in r.metrics.
 
 
 def test_two_host_devices_give_the_same_samples(result):
-    # Not a compiler setting: two host devices to shard over, as a user's
-    # `robustness_sweep.py --devices 2` asks for (the programs compile as always).
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
-    env = dict(os.environ, XLA_FLAGS=flags.strip())
+    # Two host devices to shard over, by JAX's own option (no XLA flag), as a user's
+    # `robustness_sweep.py --devices 2` asks for.
     code = CHILD.format(tests=str(pathlib.Path(__file__).parent))
     out = subprocess.run(
         [sys.executable, "-c", code],
-        env=env,
         capture_output=True,
         text=True,
         timeout=600,
