@@ -407,12 +407,20 @@ def _solve_sampled(dl: DigitalLoop, q0, qd0, x0, ts, grid, stepper: _Stepper, fl
     return _saved(dl, stepper, records, c, ts, grid, flows)
 
 
+def _on_samples(r, xp):
+    """Whether times r, in samples (t / T), fall on a sample time: the one rule
+    `_save_index` (which reads such saves) and `_needs_flows` (whether any save must be
+    flowed) share; `xp` is numpy or jax.numpy."""
+    k = xp.round(r)
+    return xp.abs(r - k) <= _ON_GRID * xp.maximum(k, 1.0)
+
+
 def _save_index(dl: DigitalLoop, ts, grid):
     """(k, j, on): each save time's interval k, solve j inside it, and whether it is the
     sample time t_k itself (read, not flowed)."""
     r = ts / dl.sample_time
+    on = _on_samples(r, jnp)
     k = jnp.round(r)
-    on = jnp.abs(r - k) <= _ON_GRID * jnp.maximum(k, 1.0)
     k = jnp.clip(jnp.where(on, k, jnp.floor(r)), 0, grid.shape[0] - 1).astype(jnp.int32)
     j = jnp.zeros_like(k)
     if len(dl.segments()) > 1:
@@ -641,8 +649,7 @@ def _needs_flows(dl: DigitalLoop, ts) -> bool:
     """Whether a save time falls inside a sample interval (a traced grid: assume so)."""
     if is_traced(ts):
         return True
-    r = np.asarray(ts, dtype=float) / dl.sample_time
-    return bool(np.any(np.abs(r - np.round(r)) > _ON_GRID * np.maximum(np.round(r), 1.0)))
+    return not bool(np.all(_on_samples(np.asarray(ts, dtype=float) / dl.sample_time, np)))
 
 
 def _inner_jumps(dl: DigitalLoop, t1: float) -> tuple[float, ...]:
