@@ -1,6 +1,6 @@
 """Reproduce Piltan & Tayebi Haghighi (2012): trial-and-error SMC vs gradient-descent SMC.
 
-The paper's protocol (../shared/PAPER.md §4) on gdsmc's default arm and step test:
+The paper's protocol (docs/paper.md §4) on gdsmc's default arm and step test:
 
 1. trial-and-error SMC with hand-picked λ, K, φ (`ControllerConfig` says how);
 2. GD-SMC: `gdsmc.tune` from those gains on the certain arm, no disturbance;
