@@ -8,7 +8,9 @@ on any `Plant`-like `model` (`mass_matrix`, `bias`, `input_matrix`) with n coord
 `q`, `qd` the (measured) state, `q_d`, `qd_d`, `qdd_d` the reference and its derivatives,
 `z = ∫ (q - q_d) dt` the integrated error (the closed loop carries it for every
 controller), `state` the controller's own state (`init_state(n)` at t = 0, rate
-`state_derivative`; the closed loop integrates it with the plant). It returns the
+`state_derivative`; the closed loop integrates it with the plant; the sampled loop,
+`simulate(..., sample_time=T)`, updates it once per sample by `discrete_update`, forward
+Euler unless the law defines its own). It returns the
 actuator inputs F = B(q)⁻¹ u for the generalized force u of `generalized_force`. Gains
 are pytree leaves, so `jax.grad` reaches them.
 """
@@ -43,7 +45,8 @@ class AbstractController(eqx.Module):
     """A control law u(q, q̇, reference, z, state) in generalized forces, mapped to actuators.
 
     A stateless law implements `generalized_force` and `sliding_surface`; one with memory
-    also `init_state` and `state_derivative`.
+    also `init_state` and `state_derivative`, and may define its own `discrete_update`
+    (the sampled loop's once-per-sample update; forward Euler by default).
     """
 
     @abc.abstractmethod
@@ -64,6 +67,17 @@ class AbstractController(eqx.Module):
     def state_derivative(self, q, qd, q_d, qd_d, z, state) -> PyTree[Float[Array, " n"]]:
         """d state/dt at the measured state and reference."""
         return ()
+
+    def discrete_update(
+        self, q, qd, q_d, qd_d, z, state, sample_time: float
+    ) -> PyTree[Float[Array, " n"]]:
+        """The state at the next sample, t_k + T, from the state at t_k and the values the
+        controller measured then (the sampled loop calls it once per sample, after the
+        law). By default forward Euler, x_{k+1} = x_k + T ẋ(t_k), what a digital
+        controller does; override it for a law with its own discrete update (an exact
+        one over the held sample, say)."""
+        rate = self.state_derivative(q, qd, q_d, qd_d, z, state)
+        return jax.tree.map(lambda x, dx: x + sample_time * dx, state, rate)
 
     def __call__(self, model, q, qd, q_d, qd_d, qdd_d, z=None, state=()) -> Float[Array, " m"]:
         """Actuator inputs F = B(q)⁻¹ u (B = `model.input_matrix`, square and invertible:
@@ -228,6 +242,11 @@ class SlidingModeController(AbstractController):
 
     def state_derivative(self, q, qd, q_d, qd_d, z, state):
         return self.reaching.state_derivative(self.sliding_surface(q, qd, q_d, qd_d, z), state)
+
+    def discrete_update(self, q, qd, q_d, qd_d, z, state, sample_time):
+        """The reaching law's `discrete_update` at the surface value S_k."""
+        S = self.sliding_surface(q, qd, q_d, qd_d, z)
+        return self.reaching.discrete_update(S, state, sample_time)
 
 
 class ComputedTorqueController(AbstractController):

@@ -6,6 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .metrics import applied_force
 from .references import AbstractReference
 from .simulate import Trajectory
 
@@ -20,8 +21,10 @@ class TrackingCost(eqx.Module):
 
     ⟨·⟩ is the time average over the run; a_j is joint j's step amplitude
     |q_d(t1) - q0| (1 where a joint does not move), so metres and radians weigh alike;
-    Ḟ is the rate of change of the actuator forces by finite differences on the saved
-    grid, the chattering the paper's boundary layer is there to prevent.
+    F is the force the plant received (`gdsmc.metrics.applied_force`: an actuator's
+    output, which a saturation clips, not the command) and Ḟ its rate of change by
+    finite differences on the saved grid, the chattering the paper's boundary layer is
+    there to prevent.
 
     Defaults: `w_effort` = 5e-6 N⁻² and `w_chatter` = 5e-6 N⁻² s² make each penalty
     about 2% of the tracking term on the default 10 s step test with the trial-and-error
@@ -46,15 +49,15 @@ class TrackingCost(eqx.Module):
 
     def terms(self, traj: Trajectory, reference: AbstractReference) -> dict[str, Array]:
         """The three terms, unweighted."""
-        ts = traj.ts
+        ts, F = traj.ts, applied_force(traj)
         e = traj.e / self.error_scale(reference, ts[-1])[None, :]
         dt = jnp.diff(ts)
-        F_rate = jnp.diff(traj.F, axis=0) / dt[:, None]
+        F_rate = jnp.diff(F, axis=0) / dt[:, None]
         # Ḟ is constant on each grid interval: its time average weighs intervals by length.
         chatter = jnp.sum(jnp.sum(F_rate**2, axis=1) * dt) / (ts[-1] - ts[0])
         return {
             "error": time_average(ts, jnp.sum(e**2, axis=1)),
-            "effort": time_average(ts, jnp.sum(traj.F**2, axis=1)),
+            "effort": time_average(ts, jnp.sum(F**2, axis=1)),
             "chatter": chatter,
         }
 
@@ -72,16 +75,16 @@ class TrackingCost(eqx.Module):
         error, force and force rate times the square root of its weight: first the T × n
         errors, then the T × m forces, then the (T - 1) × m rates, time-major. What
         Gauss–Newton and Levenberg–Marquardt (`gdsmc.LevenbergMarquardt`) descend on."""
-        ts = traj.ts
+        ts, F = traj.ts, applied_force(traj)
         dt = jnp.diff(ts)
         span = ts[-1] - ts[0]
         # trapezoid: (x_0 dt_0 + x_T dt_{T-1} + Σ_k x_k (dt_{k-1} + dt_k)) / 2
         w = jnp.concatenate([dt[:1], dt[1:] + dt[:-1], dt[-1:]]) / (2 * span)
         e = traj.e / self.error_scale(reference, ts[-1])[None, :]
-        F_rate = jnp.diff(traj.F, axis=0) / dt[:, None]
+        F_rate = jnp.diff(F, axis=0) / dt[:, None]
         parts = (
             jnp.sqrt(self.w_error * w)[:, None] * e,
-            jnp.sqrt(self.w_effort * w)[:, None] * traj.F,
+            jnp.sqrt(self.w_effort * w)[:, None] * F,
             jnp.sqrt(self.w_chatter * dt / span)[:, None] * F_rate,
         )
         return jnp.concatenate([part.ravel() for part in parts])

@@ -8,7 +8,9 @@ z_k, subtracts the estimator's disturbance estimate d̂ from the generalized for
 sends the command F_k = B̂(q̂)⁻¹(u_k - d̂_k). Then, as a digital controller does
 (forward Euler),
 
-    z_{k+1} = z_k + T e_k,     x_{k+1} = x_k + T ẋ_k     (e_k = q̂_k - q_d(t_k)).
+    z_{k+1} = z_k + T e_k,     x_{k+1} = x_k + T ẋ_k     (e_k = q̂_k - q_d(t_k)),
+
+x by the controller's `discrete_update` (forward Euler unless the law defines its own).
 
 The command is held (zero-order hold) and reaches the actuator at t_k + τ (`delay`,
 0 ≤ τ ≤ T; until then the previous command acts, and before the first sample the first
@@ -193,18 +195,19 @@ class DigitalLoop(eqx.Module):
         return _State(s.qd, qdd, dz, dx, act_rate, est_rate)
 
     def sample(self, t, c: _Carry) -> tuple[_Record, _Carry]:
-        """The controller at the sample time t: measure, estimate, command; then z and
-        x one forward-Euler step on."""
+        """The controller at the sample time t: measure, estimate, command; then z one
+        forward-Euler step on, x by the controller's `discrete_update`."""
         T, s = self.sample_time, c.state
         y = self.measured(t, s.q)
         est = c.est
         if self.estimator.discrete:
             est = self.estimator.update(est, y, ModelAcceleration(self.model, c.F_sent), T)
         E = self.estimator.estimate(est if self.estimator.discrete else s.est, y, s.qd)
-        F, u, S, e, dx = self.loop.control(t, E.q, E.qd, c.z, c.x, E.d)
+        F, u, S, e, _ = self.loop.control(t, E.q, E.qd, c.z, c.x, E.d)
         d_hat = jnp.zeros_like(E.q) if E.d is None else E.d
         record = _Record(F, u, S, e, E.q, E.qd, d_hat, c.z, c.x, est)
-        x = jax.tree.map(lambda a, b: a + T * b, c.x, dx)
+        q_d, qd_d, _ = self.loop.reference(t)
+        x = self.loop.controller.discrete_update(E.q, E.qd, q_d, qd_d, c.z, c.x, T)
         return record, c._replace(z=c.z + T * e, x=x, est=est)
 
     def arrive(self, s: _State, G) -> _State:

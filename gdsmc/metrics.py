@@ -60,6 +60,18 @@ HEADLINE_KEYS = (
 )
 
 
+def applied_force(traj) -> Float[Array, "T m"]:
+    """The actuator inputs the plant received: `traj.F_applied` where the trajectory holds
+    it (an actuator's output; in the sampled loop with a delay, the command that has
+    arrived), else the command `traj.F` (they are the same without an actuator or delay).
+
+    The one rule for which F a metric reads: effort and chattering are what the arm
+    receives, so `summary`'s control metrics and `gdsmc.TrackingCost` read this; a metric
+    about the command itself (how often it exceeds a limit) reads `traj.F`."""
+    F = getattr(traj, "F_applied", None)
+    return jnp.asarray(traj.F if F is None else F)
+
+
 def _first_true(mask: Bool[Array, " T"]) -> tuple[Array, Array]:
     """Index of the first `True` in `mask`, and whether there is one."""
     # argmax of a boolean array returns the first maximum, i.e. the first True.
@@ -173,7 +185,9 @@ def summary(traj, reference) -> dict[str, Array]:
     **Arguments:**
 
     - `traj`: anything with array attributes `ts` (T,), `q` (T, n), `e` (T, n) = q - q_d,
-      `S` (T, n) the sliding surface and `F` (T, m), such as a `gdsmc.Trajectory`.
+      `S` (T, n) the sliding surface and `F` (T, m), optionally `F_applied` (T, m), such
+      as a `gdsmc.Trajectory`. The control metrics read the force the plant received,
+      `applied_force(traj)` (F below).
     - `reference`: callable `reference(t) -> (q_d, qd_d, qdd_d)` with attribute `q0` (n,),
       such as a step reference. The step is taken from `q0` to `reference(ts[-1])[0]`.
 
@@ -216,7 +230,7 @@ def summary(traj, reference) -> dict[str, Array]:
     ts = jnp.asarray(traj.ts)
     q = jnp.asarray(traj.q)
     e = jnp.asarray(traj.e)
-    F = jnp.asarray(traj.F)
+    F = applied_force(traj)
     q0 = jnp.asarray(reference.q0)
     qf = jnp.asarray(reference(ts[-1])[0])
 

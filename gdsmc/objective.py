@@ -12,8 +12,10 @@ parametrisation:
   it inside the open interval.
 
 Tunable names are attribute paths into the controller: `"lam"`, `"K"` (the paper's
-controller), or dotted, `"surface.lam"`, `"reaching.k1"`. Scalars are broadcast to one value
-per coordinate first.
+controller), or dotted, `"surface.lam"`, `"reaching.k1"`; or into a stage of the loop that
+`simulate` is given by keyword (`STAGES`): `"estimator.tau"`, `"estimator.L"`,
+`"actuator.limit"` (a stage's parameters stay fixed unless named). Scalars are broadcast to
+one value per coordinate first.
 
 `value(params, key)` and `value_and_grad(params, key)` compile once per problem structure
 (across `Objective`s), and `key` picks the batch of conditions (`Conditions.draw(plant,
@@ -42,6 +44,7 @@ from .cost import TrackingCost
 from .dynamics import Plant
 from .parallel import check_workers, default_workers, thread_map
 from .params import as_float_array
+from .reaching import bind_sample_time
 from .references import AbstractReference
 from .simulate import check_closed_loop
 
@@ -62,12 +65,54 @@ def get_path(obj, path: str):
     return functools.reduce(getattr, path.split("."), obj)
 
 
+# The loop's stages that a tunable path can name by its first component ("estimator.tau"):
+# the modules `simulate` takes by these keywords.
+STAGES = ("actuator", "sensor", "estimator")
+
+
+def loop_parts(controller, simulate_kwargs=None) -> dict:
+    """The loop's tunable modules, by name: `"controller"`, and each stage in `STAGES`
+    that `simulate_kwargs` gives (not None)."""
+    kw = simulate_kwargs or {}
+    return {"controller": controller, **{s: kw[s] for s in STAGES if kw.get(s) is not None}}
+
+
+def stage_of(path: str) -> str | None:
+    """The stage a tunable path addresses: its first component when that names a stage
+    (`STAGES`) and more follows ("estimator.tau" -> "estimator"); None for the
+    controller (every other path)."""
+    head, _, rest = path.partition(".")
+    return head if head in STAGES and rest else None
+
+
+def resolve(parts: dict, path: str) -> tuple[object, str]:
+    """(module, path inside it) for a tunable `path` into the loop's `parts`
+    (`loop_parts`): the stage `stage_of(path)` and the rest of the path, or the
+    controller and the whole path. A `KeyError` if `parts` lacks that stage."""
+    stage = stage_of(path)
+    if stage is None:
+        return parts["controller"], path
+    return parts[stage], path[len(stage) + 1 :]
+
+
+def get_param(parts: dict, path: str):
+    """The value at the tunable `path` of the loop's `parts`."""
+    return get_path(*resolve(parts, path))
+
+
 def interval(controller, path: str) -> tuple[float, float] | None:
-    """The open interval the parameter at `path` must stay in, as its owning module
-    declares it (`intervals` class variable), or None: a positive parameter."""
+    """The open interval the parameter at `path` (inside `controller`, or any module)
+    must stay in, as its owning module declares it (`intervals`, a class variable or,
+    where it depends on the instance, a property: `GaoRate`'s q < 1/T), or None: a
+    positive parameter."""
     *owner, name = path.split(".")
     module = get_path(controller, ".".join(owner)) if owner else controller
-    return dict(getattr(type(module), "intervals", {})).get(name)
+    return dict(getattr(module, "intervals", {})).get(name)
+
+
+def param_interval(parts: dict, path: str) -> tuple[float, float] | None:
+    """`interval` of the tunable `path` of the loop's `parts`."""
+    return interval(*resolve(parts, path))
 
 
 def to_unbounded(value, bounds):
@@ -134,26 +179,61 @@ def _get_or_none(obj, name):
         return None
 
 
-def check_tunable(where: str, controller, tunable) -> tuple[str, ...]:
+def loop_paths(parts: dict) -> tuple[str, ...]:
+    """The tunable paths of the loop's `parts` (`loop_parts`): the controller's
+    (`tunable_paths`), then each stage's, prefixed by its name (`"estimator.tau"`)."""
+    paths = list(tunable_paths(parts["controller"]))
+    for name, module in parts.items():
+        if name != "controller":
+            paths += [f"{name}.{p}" for p in tunable_paths(module)]
+    return tuple(paths)
+
+
+def as_sampled(controller, simulate_kwargs):
+    """The controller as the loop runs it: its discrete-time laws given the loop's
+    `sample_time` (`bind_sample_time`), where a parameter's domain depends on T
+    (`GaoRate`'s q < 1/T); the controller itself without a sample time, or with one the
+    loop refuses (`check_closed_loop` says why)."""
+    T = (simulate_kwargs or {}).get("sample_time")
+    if T is None:
+        return controller
+    try:
+        return bind_sample_time(controller, T)
+    except ValueError:
+        return controller
+
+
+def check_tunable(where: str, controller, tunable, simulate_kwargs=None) -> tuple[str, ...]:
     """`tunable` as a tuple of paths to floating array fields inside their domain, or a
-    `ValueError` naming `where`, the path and the value."""
+    `ValueError` naming `where`, the path and the value. A path into a stage
+    (`"estimator.tau"`) needs that stage in `simulate_kwargs`."""
     if isinstance(tunable, str) or not tunable:
         raise ValueError(
             f"{where}: tunable must be a non-empty tuple of field names, got {tunable!r}"
         )
     tunable = tuple(tunable)
+    parts = loop_parts(as_sampled(controller, simulate_kwargs), simulate_kwargs)
     for path in tunable:
         try:
-            value = get_path(controller, path)
+            module, inner = resolve(parts, path)
+        except KeyError:
+            stage = stage_of(path)
+            raise ValueError(
+                f"{where}: tunable field {path!r} names the {stage}, but the loop has none "
+                f"(pass {stage}=... to tune it); its tunable paths are "
+                f"{', '.join(loop_paths(parts))}"
+            ) from None
+        try:
+            value = get_path(module, inner)
         except AttributeError:
             value = None
         if not isinstance(value, jax.Array) or not jnp.issubdtype(value.dtype, jnp.floating):
             raise ValueError(
                 f"{where}: tunable field {path!r} is not an array field of "
-                f"{type(controller).__name__}; its tunable paths are "
-                f"{', '.join(tunable_paths(controller))}"
+                f"{type(module).__name__}; its tunable paths are "
+                f"{', '.join(loop_paths(parts))}"
             )
-        v, bounds = np.asarray(value), interval(controller, path)
+        v, bounds = np.asarray(value), interval(module, inner)
         lo, hi = (0.0, np.inf) if bounds is None else bounds
         if not np.all((v > lo) & (v < hi)):
             space = "> 0 to tune in log space" if bounds is None else f"inside ({lo}, {hi})"
@@ -161,11 +241,17 @@ def check_tunable(where: str, controller, tunable) -> tuple[str, ...]:
     return tunable
 
 
-def _broadcast(controller, tunable, n):
+def tuned_stages(tunable) -> tuple[str, ...]:
+    """The stages (`STAGES`) that the tunable paths address, in `STAGES` order."""
+    named = {stage_of(p) for p in tunable}
+    return tuple(s for s in STAGES if s in named)
+
+
+def _broadcast(parts, tunable, n):
     return eqx.tree_at(
-        lambda c: [get_path(c, p) for p in tunable],
-        controller,
-        [jnp.broadcast_to(get_path(controller, p), (n,)) for p in tunable],
+        lambda ps: [get_param(ps, p) for p in tunable],
+        parts,
+        [jnp.broadcast_to(get_param(parts, p), (n,)) for p in tunable],
     )
 
 
@@ -187,19 +273,34 @@ class _Problem(eqx.Module):
     mode: str = eqx.field(static=True)
     batch: int | None = eqx.field(static=True)
 
-    def controller_at(self, theta):
-        """The controller with the tunable parameters at unbounded values `theta`."""
+    def parts(self) -> dict:
+        """The loop's tunable modules (`loop_parts`) as given."""
+        return loop_parts(self.controller, self.simulate_kwargs)
+
+    def parts_at(self, theta) -> dict:
+        """The loop's tunable modules with the tunable parameters at unbounded values
+        `theta`."""
         pairs = zip(self.tunable, self.intervals, strict=True)
         values = [from_unbounded(theta[p], b) for p, b in pairs]
         return eqx.tree_at(
-            lambda c: [get_path(c, p) for p in self.tunable], self.controller, values
+            lambda ps: [get_param(ps, p) for p in self.tunable], self.parts(), values
         )
+
+    def at(self, theta):
+        """(controller, simulate keywords): the loop at unbounded values `theta`."""
+        parts = self.parts_at(theta)
+        controller = parts.pop("controller")
+        return controller, {**self.simulate_kwargs, **parts}
+
+    def controller_at(self, theta):
+        """The controller with the tunable parameters at unbounded values `theta`."""
+        return self.parts_at(theta)["controller"]
 
     def _runs(self, theta, key, adjoint, measure):
         """(measure(trajectory), ok) of each condition's closed loop at `theta` (a leading
         batch axis), or of the one nominal run when `batch` is None."""
         _TRACES[0] += 1  # runs only while tracing
-        ctrl = self.controller_at(theta)
+        ctrl, simulate_kwargs = self.at(theta)
 
         def one(i):
             traj = self.conditions.run(
@@ -212,7 +313,7 @@ class _Problem(eqx.Module):
                 model=self.model,
                 disturbance=self.disturbance,
                 adjoint=adjoint,
-                **self.simulate_kwargs,
+                **simulate_kwargs,
             )
             return measure(traj), traj.ok
 
@@ -382,7 +483,8 @@ class Objective:
     - `plant`, `controller`, `reference`, `t1`, `model`, `disturbance`: the closed loop,
       as for `simulate` (extra keywords go to `simulate`).
     - `cost`: a scalar function of (trajectory, reference); default `TrackingCost()`.
-    - `tunable`: attribute paths of the tuned parameters (`"lam"`, `"surface.lam"`, ...):
+    - `tunable`: attribute paths of the tuned parameters (`"lam"`, `"surface.lam"`, ...),
+      or of a stage given as a keyword (`"estimator.tau"`, `"actuator.limit"`: `STAGES`):
       floating arrays inside their domain (positive, or inside their module's declared
       `intervals`).
     - `conditions`: a `gdsmc.Conditions` (default: none, the nominal loop). Its noise is
@@ -397,12 +499,13 @@ class Objective:
       default `default_workers()`.
 
     **Attributes and methods:** `params` (dict path -> unbounded array, at the given
-    controller), `controller(params)`, `value(params, key)`, `value_and_grad(params, key)`
-    (exact for the autodiff modes; raise `RuntimeError` if a solve fails or a value is
-    non-finite), and `evaluate(params, key) -> (cost, grad, ok)` and
-    `evaluate_value(params, key) -> (cost, ok)` that report instead of raising; for a
-    cost with residuals (`TrackingCost`), `evaluate_residuals(params, key) -> (cost,
-    residuals, jacobian, ok)`; `values(params_batch, key) -> (costs, oks)` at a batch
+    controller), `controller(params)`, `stages(params)` (the tuned stages, by name),
+    `value(params, key)`, `value_and_grad(params, key)` (exact for the autodiff modes;
+    raise `RuntimeError` if a solve fails or a value is non-finite), and
+    `evaluate(params, key) -> (cost, grad, ok)` and `evaluate_value(params, key) ->
+    (cost, ok)` that report instead of raising; for a cost with residuals
+    (`TrackingCost`), `evaluate_residuals(params, key) -> (cost, residuals, jacobian,
+    ok)`; `values(params_batch, key) -> (costs, oks)` at a batch
     of points, vmapped. Gradients are with respect to the unbounded params.
     """
 
@@ -425,7 +528,7 @@ class Objective:
         **simulate_kwargs,
     ):
         where = "Objective"
-        tunable = check_tunable(where, controller, tunable)
+        tunable = check_tunable(where, controller, tunable, simulate_kwargs)
         if gradient not in GRADIENTS:
             raise ValueError(f"{where}: gradient must be one of {GRADIENTS}, got {gradient!r}")
         if batch is not None and (isinstance(batch, bool) or int(batch) != batch or batch < 1):
@@ -445,7 +548,10 @@ class Objective:
         check_noise_or_measurement(where, conditions.measurement_std, measurement)
         self.workers = default_workers() if workers is None else check_workers(where, workers)
         self.fd_step = float(fd_step)
-        controller = _broadcast(controller, tunable, reference.q0.shape[0])
+        parts = _broadcast(loop_parts(controller, simulate_kwargs), tunable, reference.q0.shape[0])
+        controller = parts.pop("controller")
+        simulate_kwargs = {**simulate_kwargs, **parts}
+        domains = loop_parts(as_sampled(controller, simulate_kwargs), simulate_kwargs)
         conditions = conditions.calibrated(
             plant, controller, reference, t1, model=model, **simulate_kwargs
         )
@@ -462,7 +568,7 @@ class Objective:
             simulate_kwargs,
             float(t1),
             tunable,
-            tuple(interval(controller, p) for p in tunable),
+            tuple(param_interval(domains, p) for p in tunable),
             AUTODIFF_MODE if gradient == "autodiff" else gradient,
             None if batch is None else int(batch),
         )
@@ -486,14 +592,21 @@ class Objective:
         """The unbounded parameters at the controller given, as numpy-backed arrays (so
         every iterate has the same types: no retrace)."""
         p = self._problem
+        parts = p.parts()
         return {
-            path: jnp.asarray(np.asarray(to_unbounded(get_path(p.controller, path), b)))
+            path: jnp.asarray(np.asarray(to_unbounded(get_param(parts, path), b)))
             for path, b in zip(p.tunable, p.intervals, strict=True)
         }
 
     def controller(self, params) -> eqx.Module:
         """The controller at `params`."""
         return self._problem.controller_at(params)
+
+    def stages(self, params) -> dict[str, eqx.Module]:
+        """The tuned stages at `params`: {name: module} for each stage a tunable path
+        names (`"estimator"` for `"estimator.tau"`); empty when none is tuned."""
+        parts = self._problem.parts_at(params)
+        return {name: parts[name] for name in tuned_stages(self.tunable)}
 
     def evaluate(self, params, key: PRNGKeyArray | None = None):
         """(cost, gradient (numpy, params' structure), ok): ok is False when a solve

@@ -12,7 +12,9 @@ A law with memory (super-twisting's v, the adaptive gain K̂) declares it: `init
 gives its value at t = 0, `state_derivative(S, state)` its rate; the closed loop integrates
 it with the plant (`Trajectory.controller_state`). Under `FixedStep` the rate, like the
 control, is sampled at each step's start and held (a digital controller's forward-Euler
-update).
+update). The sampled loop (`simulate(..., sample_time=T)`) updates it once per sample by
+`discrete_update(S, state, T)`: forward Euler, state + T state_derivative(S, state), unless
+the law defines its own.
 
 A discrete-time law (`AbstractSampledReaching`: `ImplicitRate`, `GaoRate`) is designed for
 the sampled loop (`simulate(..., sample_time=T)`): it gives r_k from S_k, the sample time T
@@ -72,9 +74,10 @@ class AbstractReaching(AbstractParametrised):
     """A reaching law r(S, state), per coordinate.
 
     Implement `force`; a law with memory also overrides `init_state` and
-    `state_derivative` (a pytree of (n,) arrays). `sw` needs the fields `phi` and
-    `switching`, which every built-in law has (a `switching` field is checked at
-    construction; φ may be None only with `"sign"`, which does not read it).
+    `state_derivative` (a pytree of (n,) arrays), and may override `discrete_update`.
+    `sw` needs the fields `phi` and `switching`, which every built-in law has (a
+    `switching` field is checked at construction; φ may be None only with `"sign"`,
+    which does not read it).
     """
 
     # Every built-in law has the fields `phi` and `switching` (not declared here as
@@ -106,6 +109,14 @@ class AbstractReaching(AbstractParametrised):
     def state_derivative(self, S, state) -> PyTree[Float[Array, " n"]]:
         """d state/dt at the surface value S."""
         return ()
+
+    def discrete_update(self, S, state, sample_time: float) -> PyTree[Float[Array, " n"]]:
+        """The state at the next sample of the sampled loop, from the state and the surface
+        value S_k at this one, T = `sample_time` later. By default forward Euler, state +
+        T state_derivative(S_k, state) (what a digital controller does); override it for a
+        law with its own discrete update (an exact one over the held sample, say)."""
+        rate = self.state_derivative(S, state)
+        return jax.tree.map(lambda x, dx: x + sample_time * dx, state, rate)
 
 
 class ConstantRate(AbstractReaching):
@@ -297,8 +308,10 @@ class GaoRate(AbstractSampledReaching):
     so that on a perfect model with ∂S/∂ė = 1 (the prediction S_{k+1} = S_k + T D̂⁻¹ r_k
     of `ImplicitRate`) (S_{k+1} - S_k)/T = -q S_k - ε sgn S_k to first order in T. After
     reaching, S stays in the quasi-sliding band |S| ≤ εT/(1 - qT) (Gao, Wang and Homaifa,
-    "Discrete-time variable structure control systems"), which needs qT < 1 (checked once
-    T is bound).
+    "Discrete-time variable structure control systems"), which needs qT < 1: checked once
+    T is bound (a `ValueError` naming q, T and qT), and, for tuning, q's domain is then the
+    open interval (0, 1/T) (`intervals`), so that tuning's unbounded parametrisation keeps
+    a tuned q inside it.
 
     **Arguments:** `q` > 0 (1/s), `eps` ε > 0 (units of S per s), scalars or per
     coordinate; `sample_time` (keyword, set by the sampled loop).
@@ -308,12 +321,19 @@ class GaoRate(AbstractSampledReaching):
     eps: Float[Array, "*n"] = eqx.field(converter=as_float_array)
     positive: ClassVar = ("q", "eps")
 
+    @property
+    def intervals(self) -> dict[str, tuple[float, float]]:
+        """q in (0, 1/T) once T is bound (Gao's contraction 0 < 1 - qT < 1); none before."""
+        T = self.sample_time
+        return {} if T is None else {"q": (0.0, 1.0 / T)}
+
     def __check_init__(self):
         T = self.sample_time
         if T is not None and not is_traced(self.q) and not np.all(np.asarray(self.q) * T < 1):
+            q = np.asarray(self.q)
             raise ValueError(
-                f"GaoRate.q must satisfy q * sample_time < 1, got q={np.asarray(self.q).tolist()} "
-                f"with sample_time={T!r}"
+                f"GaoRate.q must satisfy q * sample_time < 1 (Gao's contraction 1 - qT > 0), "
+                f"got q={q.tolist()} with sample_time={T!r}: qT={(q * T).tolist()}"
             )
 
     def sampled_force(self, S, state, D):

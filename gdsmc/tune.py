@@ -40,9 +40,11 @@ from .objective import (
     DEFAULT_FD_STEP,
     Objective,
     _unflatten,
+    as_sampled,
     check_tunable,
-    get_path,
-    interval,
+    get_param,
+    loop_parts,
+    param_interval,
     to_unbounded,
 )
 from .references import AbstractReference
@@ -55,6 +57,9 @@ class TuneResult:
 
     - `controller`: the controller at the last accepted iterate.
     - `best`: the controller with the lowest cost seen; `best_cost` that cost.
+    - `stages`, `best_stages`: the tuned stages of the loop (`{"estimator": ...}` when a
+      tunable path is `"estimator.tau"`, say) at those two iterates; empty when no
+      stage is tuned.
     - `initial_cost`: the cost at the start.
     - `history`: per accepted iterate (0 = start): `cost`, `grad_norm` (of the gradient of
       J/J0 in the unbounded parameters), `step_scale` (1, or less after rejected trials),
@@ -74,6 +79,8 @@ class TuneResult:
     history: dict[str, np.ndarray]
     message: str
     traces: int
+    stages: dict[str, eqx.Module] = dataclasses.field(default_factory=dict)
+    best_stages: dict[str, eqx.Module] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass
@@ -130,7 +137,8 @@ def tune(
     **Arguments:**
     - `plant`, `controller`, `reference`, `t1`, `model`, `disturbance`, `cost`,
       `tunable`, `gradient`, `batch`, `fd_step`, `workers` and extra keywords (for
-      `simulate`): the objective, as for `gdsmc.Objective`. The paper's protocol: the
+      `simulate`): the objective, as for `gdsmc.Objective` (a tunable path may name a
+      stage given as a keyword: `"estimator.tau"`). The paper's protocol: the
       certain arm (`model=None`), no disturbance, `tunable=("lam", "K")`.
     - `optimizer`: the step rule (`gdsmc.descent`). None (default): for a cost that shows
       its residuals (`TrackingCost`), `gdsmc.LevenbergMarquardt()` on the residuals'
@@ -154,11 +162,12 @@ def tune(
     - `checkpoint`, `checkpoint_every`, `resume`: write the tuning state to `checkpoint`
       every `checkpoint_every` iterations and at the end (atomically; `gdsmc.checkpoint`);
       with `resume=True` continue from it (a missing file starts afresh). A checkpoint
-      records its problem: the plant, model, controller (all but the tuned values),
-      reference, t1, cost, disturbance, conditions, key, batch, resample, gradient mode,
-      solver, save grid and other `simulate` keywords; resuming a checkpoint of another
-      problem is a `ValueError` naming the file and the first of these that differs. The
-      step rule's settings and `bounds` are not part of the problem.
+      records its problem: the plant, model, controller and stages (all but the tuned
+      values), reference, t1, cost, disturbance, conditions, key, batch, resample,
+      gradient mode, solver, save grid and other `simulate` keywords; resuming a
+      checkpoint of another problem is a `ValueError` naming the file and the first of
+      these that differs. The step rule's settings and `bounds` are not part of the
+      problem.
     - `progress`: show a progress bar; `callback(iteration, cost, controller)` after each
       accepted step.
 
@@ -171,8 +180,9 @@ def tune(
         **simulate_kwargs,
     )  # fmt: skip
     rule = step_rule(optimizer, cost)
-    tunable = check_tunable("tune", controller, tunable)
-    log_bounds = _log_bounds(bounds, controller, tunable)
+    tunable = check_tunable("tune", controller, tunable, simulate_kwargs)
+    domains = loop_parts(as_sampled(controller, simulate_kwargs), simulate_kwargs)
+    log_bounds = _log_bounds(bounds, domains, tunable)
     traces_before = _TRACES[0]
     obj = Objective(
         plant, controller, reference, t1, cost=cost, tunable=tunable, conditions=conditions,
@@ -223,6 +233,8 @@ def tune(
         history={k: np.asarray(v) for k, v in state.history.items()},
         message=message,
         traces=_TRACES[0] - traces_before,
+        stages=obj.stages(state.theta),
+        best_stages=obj.stages(state.best_theta),
     )
 
 
@@ -234,15 +246,15 @@ def _check_loop(steps, max_retries, checkpoint_every):
         raise ValueError(f"tune: checkpoint_every must be >= 1, got {checkpoint_every}")
 
 
-def _log_bounds(bounds, controller, tunable):
+def _log_bounds(bounds, parts, tunable):
     """The box bounds in the unbounded parametrisation, checked before any compilation:
     inside the parameter's open domain ((0, inf) for a positive one, else its module's
-    declared interval), low < high."""
+    declared interval, found in the loop's `parts`), low < high."""
     out = {}
     for path, (lo, hi) in (bounds or {}).items():
         if path not in tunable:
             raise ValueError(f"tune: bounds names {path!r}, which is not tunable {tunable}")
-        b = interval(controller, path)
+        b = param_interval(parts, path)
         d_lo, d_hi = (0.0, np.inf) if b is None else b
         if not (d_lo < lo < hi < d_hi):
             raise ValueError(
@@ -255,8 +267,8 @@ def _log_bounds(bounds, controller, tunable):
 
 def _values(obj, theta):
     """The tuned parameters' values at `theta`, as numpy arrays."""
-    ctrl = obj.controller(theta)
-    return {p: np.asarray(get_path(ctrl, p)) for p in obj.tunable}
+    parts = obj._problem.parts_at(theta)
+    return {p: np.asarray(get_param(parts, p)) for p in obj.tunable}
 
 
 def _norm(g, j0):
@@ -404,10 +416,11 @@ def _problem(obj, conditions, key, resample) -> dict:
     reported: everything J and its gradient depend on except the tuned values (the
     checkpoint holds those). `conditions` as the user gave them (calibration follows)."""
     p = obj._problem
-    kwargs = {**_SIMULATE_DEFAULTS, **p.simulate_kwargs}
     untuned = eqx.tree_at(
-        lambda c: [get_path(c, q) for q in p.tunable], p.controller, ["tuned"] * len(p.tunable)
+        lambda ps: [get_param(ps, q) for q in p.tunable], p.parts(), ["tuned"] * len(p.tunable)
     )
+    kwargs = {**_SIMULATE_DEFAULTS, **p.simulate_kwargs, **untuned}
+    untuned = kwargs.pop("controller")
     gradient = f"fd (step {obj.fd_step!r})" if p.mode == "fd" else p.mode
     fields = {
         "plant": p.plant,

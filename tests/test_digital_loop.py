@@ -4,6 +4,8 @@ recursion x_{k+1} = A_d x_k + B_d u_k written here by hand (with delays, saturat
 digital integral, estimators and a lagging actuator), and its gradients are central
 differences'."""
 
+import functools
+
 import diffrax
 import equinox as eqx
 import jax
@@ -11,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
+from jax.flatten_util import ravel_pytree
 
 import gdsmc
 from gdsmc.actuators import Chain, Lag, RateLimit, Saturation
@@ -155,15 +158,42 @@ def test_a_delay_inside_the_sample_equals_the_two_segment_recursion():
     np.testing.assert_allclose(traj.qd, x[:, 2:], rtol=0, atol=1e-10)
 
 
-def test_saturation_equals_the_clipped_recursion():
-    limit = np.array([3.0, 4.0])
-    traj = gdsmc.simulate(PLANT, pid(), REF, T1, sample_time=T, actuator=Saturation(limit), **TIGHT)
+LIMIT = np.array([3.0, 4.0])
+
+
+@pytest.fixture(scope="module")
+def saturated():
+    """The sampled PID behind `Saturation(LIMIT)`, a limit the command exceeds."""
+    return gdsmc.simulate(PLANT, pid(), REF, T1, sample_time=T, actuator=Saturation(LIMIT), **TIGHT)
+
+
+def test_saturation_equals_the_clipped_recursion(saturated):
+    limit, traj = LIMIT, saturated
     x, _, u = pid_recursion(limit=limit)
     assert np.sum(np.abs(u) == limit) >= 4  # the limit binds
     np.testing.assert_allclose(traj.q, x[:, :2], rtol=0, atol=1e-10)
     np.testing.assert_allclose(traj.F_applied, u, rtol=0, atol=1e-9)
     # the trajectory keeps the unclipped command too
     assert np.max(np.abs(traj.F)) > np.max(limit) + 1
+
+
+def test_control_metrics_and_the_cost_read_the_applied_force(saturated):
+    """What the arm receives is the clipped force: `summary`'s control RMS, peak and
+    chattering index and `TrackingCost`'s effort are those of np.clip(command, ±limit)
+    (and of the saved applied force), computed here by numpy, not the command's."""
+    traj = saturated
+    ts, command, applied = (np.asarray(a) for a in (traj.ts, traj.F, traj.F_applied))
+    clipped = np.clip(command, -LIMIT, LIMIT)
+    rms = np.sqrt(np.mean(clipped**2))
+    assert np.sqrt(np.mean(command**2)) > 1.2 * rms  # the limit is far below the command
+    m = gdsmc.metrics.summary(traj, REF)
+    np.testing.assert_allclose(m["control_rms"], rms, rtol=1e-12)
+    np.testing.assert_allclose(m["control_rms"], np.sqrt(np.mean(applied**2)), rtol=1e-12)
+    np.testing.assert_allclose(m["control_peak"], LIMIT.max(), rtol=1e-12)
+    tv = np.sum(np.abs(np.diff(clipped, axis=0))) / T1
+    np.testing.assert_allclose(m["chattering_index"], tv, rtol=1e-9)
+    effort = np.trapezoid(np.sum(clipped**2, axis=1), ts) / T1
+    np.testing.assert_allclose(gdsmc.TrackingCost().terms(traj, REF)["effort"], effort, rtol=1e-9)
 
 
 def test_rate_limit_then_saturation_equals_their_recursion():
@@ -371,6 +401,109 @@ def test_reverse_mode_gradient_equals_central_differences(central_differences):
 def test_forward_mode_gradient_equals_central_differences(central_differences):
     grad = jax.jacfwd(lambda th: smc_cost(th, diffrax.ForwardMode()))(THETA)
     np.testing.assert_allclose(grad, central_differences, rtol=1e-5)
+
+
+# --- tuning the loop's stages by dotted path ---------------------------------------------
+
+SMC = gdsmc.SlidingModeController(jnp.array([4.0, 6.0]), jnp.array([2.0, 1.5]), 0.5)
+# the estimator each case tunes beside the SMC's gains, and its tunable paths
+STAGE_CASES = {
+    "dirty": (DirtyDerivative(0.03), ("lam", "K", "estimator.tau")),
+    "levant": (LevantDifferentiator(20.0), ("lam", "K", "estimator.L")),
+}
+
+
+def stage_objective(case, gradient):
+    estimator, tunable = STAGE_CASES[case]
+    return gdsmc.Objective(
+        PLANT, SMC, REF, T1, tunable=tunable, gradient=gradient, workers=1, sample_time=T,
+        estimator=estimator, **TIGHT,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module", params=list(STAGE_CASES))
+def stage_gradients(request):
+    """(central differences of J in the unbounded parameters, at x ± h e_i; the
+    forward-mode gradient; the reverse-mode gradient), flat in `params` order. J at the
+    points is the cost the reverse-mode objective evaluates (its program's primal, the
+    same J as `value`'s: one compiled program fewer)."""
+    forward, reverse = (stage_objective(request.param, g) for g in ("forward", "reverse"))
+    flat, unravel = ravel_pytree(reverse.params)
+    flat, h = np.asarray(flat), 1e-5
+
+    def cost(x):
+        c, _, ok = reverse.evaluate(unravel(jnp.asarray(x)))
+        assert ok
+        return c
+
+    fd = np.array([(cost(flat + h * e) - cost(flat - h * e)) / (2 * h) for e in np.eye(flat.size)])
+    grads = []
+    for obj in (forward, reverse):
+        _, g, ok = obj.evaluate(obj.params)
+        assert ok
+        grads.append(np.asarray(ravel_pytree(g)[0]))
+    return fd, *grads
+
+
+def test_stage_parameters_have_exact_gradients_in_forward_and_reverse_mode(stage_gradients):
+    """The SMC's λ, K and the estimator's τ (`DirtyDerivative`) or L
+    (`LevantDifferentiator`), tuned by dotted path in the sampled loop: both exact modes
+    equal central differences of J to 1e-5 relative, per component."""
+    fd, forward, reverse = stage_gradients
+    assert fd.shape == (6,) and np.all(np.abs(fd) > 1e-6 * np.max(np.abs(fd)))
+    assert np.abs(fd[2:4]).min() > 0  # the estimator's parameter moves J
+    np.testing.assert_allclose(forward, fd, rtol=1e-5)
+    np.testing.assert_allclose(reverse, fd, rtol=1e-5)
+
+
+def test_tune_moves_a_stage_parameter_and_resumes_its_checkpoint(tmp_path):
+    """`tune` with "estimator.tau" among the tunable paths: τ moves, the cost falls, and
+    `TuneResult.stages["estimator"]` is the estimator at the history's last row; a
+    checkpoint of two steps resumes to the third, and a run tuning another set of
+    parameters refuses it."""
+    estimator, tunable = STAGE_CASES["dirty"]
+    kw = dict(
+        tunable=tunable, optimizer=gdsmc.ArmijoDescent(), gradient="forward", workers=1,
+        progress=False, sample_time=T, estimator=estimator, checkpoint=tmp_path / "ck",
+        **TIGHT,
+    )  # fmt: skip
+    first = gdsmc.tune(PLANT, SMC, REF, T1, steps=2, **kw)
+    result = gdsmc.tune(PLANT, SMC, REF, T1, steps=3, resume=True, **kw)
+    h = result.history
+    assert len(h["cost"]) == 4 and h["cost"][-1] < h["cost"][0]
+    for name in ("cost", "estimator.tau", "lam"):
+        np.testing.assert_array_equal(h[name][:3], first.history[name])
+    tau = h["estimator.tau"]
+    assert np.all(np.abs(tau[-1] - tau[0]) > 1e-6)  # τ moved, per coordinate
+    assert set(result.stages) == {"estimator"} and set(result.best_stages) == {"estimator"}
+    np.testing.assert_array_equal(result.stages["estimator"].tau, tau[-1])
+    np.testing.assert_array_equal(result.controller.lam, h["lam"][-1])
+    with pytest.raises(ValueError, match=r"tune: checkpoint .* it tunes \['lam', 'K', "):
+        gdsmc.tune(PLANT, SMC, REF, T1, steps=3, resume=True, **{**kw, "tunable": ("lam", "K")})
+
+
+@pytest.mark.parametrize(
+    "where, kwargs, match",
+    [
+        ("Objective", dict(tunable=("lam", "estimator.tau")),
+         r"tunable field 'estimator.tau' names the estimator, but the loop has none \(pass "
+         r"estimator=\.\.\. to tune it\); its tunable paths are K, lam, phi, surface.lam, "
+         r"reaching.K, reaching.phi$"),
+        ("Objective", dict(tunable=("estimator.tau",), estimator=LevantDifferentiator(1.0)),
+         r"tunable field 'estimator.tau' is not an array field of LevantDifferentiator; its "
+         r"tunable paths are .*reaching.phi, estimator.L$"),
+        ("tune", dict(tunable=("lam", "estimator.lambda0"), estimator=LevantDifferentiator(1.0)),
+         r"tunable field 'estimator.lambda0' is not an array field of LevantDifferentiator"),
+        ("tune", dict(tunable=("actuator.limit",)),
+         r"tunable field 'actuator.limit' names the actuator"),
+    ],
+)  # fmt: skip
+def test_a_bad_stage_path_is_refused_before_compiling(where, kwargs, match):
+    before = len(COMPILES)
+    run = gdsmc.Objective if where == "Objective" else functools.partial(gdsmc.tune, steps=1)
+    with pytest.raises(ValueError, match=f"^{where}: " + match):
+        run(PLANT, SMC, REF, T1, sample_time=T, **kwargs)
+    assert len(COMPILES) == before
 
 
 def scaled_masses(key):

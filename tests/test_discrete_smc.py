@@ -28,6 +28,7 @@ import gdsmc
 from gdsmc.objective import check_tunable, tunable_paths
 from gdsmc.reaching import (
     AbstractSampledReaching,
+    AdaptiveRate,
     ConstantRate,
     ExponentialRate,
     GaoRate,
@@ -179,6 +180,57 @@ def test_gao_rate_keeps_the_quasi_sliding_band(loop):
             assert after >= 0.4 * EPS_GAO * T, (T, j)
 
 
+# --- a law's own discrete update ----------------------------------------------------------
+
+
+class ExactAdaptiveRate(AdaptiveRate):
+    """`AdaptiveRate` with the exact update of K̂̇ = rate |S| - leak (K̂ - K0) over a sample
+    with S held: K̂_{k+1} = K̄ + (K̂_k - K̄) e^(-leak T), K̄ = K0 + rate |S_k| / leak."""
+
+    def discrete_update(self, S, state, sample_time):
+        target = self.K0 + self.rate * jnp.abs(S) / self.leak
+        return target + (state - target) * jnp.exp(-self.leak * sample_time)
+
+
+K0_AD, RATE_AD, LEAK_AD, PHI_AD = np.array([2.0, 1.0]), 50.0, 200.0, 0.05
+T_AD, T1_AD = 2e-3, 0.04
+
+
+def adaptive_recursion(exact: bool):
+    """(q_k, K̂_k, F_k) of the sampled adaptive SMC by hand: S_k = q̇_k + λ e_k, F_k =
+    m (-λ q̇_k) - K̂_k tanh(S_k/φ), the exact double-integrator step under F_k, and K̂
+    by the exact update (`exact`) or forward Euler."""
+    q, qd, K_hat, out = np.zeros(2), np.zeros(2), K0_AD.copy(), []
+    for _ in range(int(round(T1_AD / T_AD)) + 1):
+        S = qd + LAM * (q - QF)
+        F = M * (-LAM * qd) - K_hat * np.tanh(S / PHI_AD)
+        out.append((q, K_hat, F))
+        q, qd = q + T_AD * qd + 0.5 * T_AD**2 * F / M, qd + T_AD * F / M
+        if exact:
+            target = K0_AD + RATE_AD * np.abs(S) / LEAK_AD
+            K_hat = target + (K_hat - target) * np.exp(-LEAK_AD * T_AD)
+        else:
+            K_hat = K_hat + T_AD * (RATE_AD * np.abs(S) - LEAK_AD * (K_hat - K0_AD))
+    return [np.array(a) for a in zip(*out, strict=True)]
+
+
+@pytest.mark.parametrize("exact", [True, False])
+def test_a_law_with_its_own_discrete_update_is_updated_by_it(exact):
+    """The sampled loop updates the law's state by its `discrete_update` when it defines
+    one (`ExactAdaptiveRate`: the exact exponential update), and by forward Euler, x_{k+1}
+    = x_k + T ẋ_k, when it does not (`AdaptiveRate`): each equals its hand-written
+    recursion at every sample, and the two recursions differ."""
+    law = (ExactAdaptiveRate if exact else AdaptiveRate)(K0_AD, RATE_AD, LEAK_AD, PHI_AD)
+    traj = gdsmc.simulate(PLANT, _smc(law), REF, T1_AD, sample_time=T_AD, rtol=1e-12, atol=1e-14)
+    q, K_hat, F = adaptive_recursion(exact)
+    other = adaptive_recursion(not exact)[1]
+    assert np.max(np.abs(K_hat - other)) > 0.05 * np.max(np.abs(K_hat - K0_AD))
+    assert bool(traj.ok)
+    np.testing.assert_allclose(traj.controller_state, K_hat, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(traj.q, q, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(traj.F, F, rtol=1e-12, atol=1e-12)
+
+
 # --- the laws by themselves --------------------------------------------------------------
 
 
@@ -237,6 +289,26 @@ def test_gao_rate_gives_gaos_recursion_on_the_model():
 def test_sampled_laws_refuse_bad_gains(build, match):
     with pytest.raises(ValueError, match=match):
         build()
+
+
+def test_tuning_keeps_gaos_q_inside_its_contraction():
+    """In the sampled loop at T, tuning parametrises GaoRate.q by the logit of (0, 1/T):
+    every unbounded value maps inside (x = 0 to the middle, 1/(2T)), so no step can leave
+    Gao's qT < 1; box bounds past 1/T are refused."""
+    T = 1e-3
+    ctrl = _smc(GaoRate(Q_GAO, EPS_GAO))
+    obj = gdsmc.Objective(PLANT, ctrl, REF, T1, tunable=("reaching.q",), sample_time=T)
+    np.testing.assert_allclose(obj.controller(obj.params).reaching.q, Q_GAO, rtol=1e-12)
+    for x in (-60.0, 0.0, 60.0):
+        q = np.asarray(obj.controller({"reaching.q": jnp.full(2, x)}).reaching.q)
+        assert np.all((q > 0) & (q * T < 1)), (x, q)
+    middle = obj.controller({"reaching.q": jnp.zeros(2)}).reaching.q
+    np.testing.assert_allclose(middle, 0.5 / T, rtol=1e-12)
+    with pytest.raises(ValueError, match=r"bounds\['reaching.q'\] must be 0 < low < high < 1000"):
+        gdsmc.tune(
+            PLANT, ctrl, REF, T1, tunable=("reaching.q",), bounds={"reaching.q": (1.0, 2000.0)},
+            sample_time=T,
+        )  # fmt: skip
 
 
 def test_gains_are_leaves_and_the_sample_time_is_static():
