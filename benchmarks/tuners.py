@@ -9,7 +9,8 @@ every evaluation timed, compilation included).
 The default tuner (`gdsmc.tune`'s default step rule, tuner "default") gets `--seconds` of
 wall time per run; every other tuner `factor` times that (the issue's protocol: CMA-ES gets
 100x the default's time). Each record times one tuner against the default on one problem
-and start: the target is the best cost CMA-ES found in its budget (median over seeds),
+and start: the target is the best cost CMA-ES found in its budget (median over seeds;
+reached within `REACH_RTOL` of it, experiments/tuners_harness.py),
 gdsmc_s the default's median time to reach it, baseline_s the other tuner's, ratio =
 baseline_s / gdsmc_s (> 1: the default is faster; the target is ≥ 10 against CMA-ES); None
 where one never reached it. The notes give each one's final J/J0 and whether the default
@@ -36,7 +37,7 @@ def records_for(case: str, out: dict) -> list[dict]:
     import tuners_harness as H
 
     res, j0 = out["results"], out["j0"]
-    target = float(np.median([r.best_cost for r in res["cma-es"]]))
+    target = H.target(res)
     best = min(r.best_cost for rs in res.values() for r in rs)
 
     def median_time(name):
@@ -62,12 +63,35 @@ def records_for(case: str, out: dict) -> list[dict]:
                 "baseline_s": other_s,
                 "ratio": other_s / default_s if other_s is not None and default_s else None,
                 "n": len(res[name]),
-                "notes": f"target J/J0 {target / j0:.4g} (CMA-ES's best); final J/J0 "
+                "notes": f"target J/J0 {target / j0:.5g} (CMA-ES's best, +{H.REACH_RTOL:g}); "
+                f"final J/J0 "
                 f"default {final('default'):.4g}, {name} {final(name):.4g}; default within "
                 f"1% of the best any run found ({best / j0:.4g}): {within}",
             }
         )
     return rows
+
+
+def traces_of(out: dict) -> dict:
+    """Every run's evaluations (time, evaluations, cost) and best cost, JSON-ready: the
+    records can be recomputed from them at another target."""
+    return {
+        "j0": out["j0"],
+        "runs": {
+            name: [
+                {"seed": r.seed, "best_cost": r.best_cost, "wall_s": r.wall,
+                 **{k: np.asarray(r.trace[k], float).tolist() for k in ("t", "evals", "cost")}}
+                for r in rs
+            ]
+            for name, rs in out["results"].items()
+        },
+    }  # fmt: skip
+
+
+def save_traces(path, traces: dict):
+    """The traces beside the records (`<json>-traces.json`), rewritten after each case."""
+    if path:
+        save(str(pathlib.Path(path).with_suffix("")) + "-traces.json", traces)
 
 
 def main(argv=None):
@@ -97,7 +121,7 @@ def main(argv=None):
         raise SystemExit(f"error: the target is CMA-ES's best cost: {skipped['cma-es']}")
     names = list(dict.fromkeys(names))
     budget = {n: H.Budget(a.seconds * (1 if n == "default" else a.factor), 10**9) for n in names}
-    records = []
+    records, traces = [], {}
     for pname in a.problems:
         for start in a.starts:
             print(f"{H.PROBLEM_LABELS[pname]}, {start} start:", flush=True)
@@ -108,6 +132,8 @@ def main(argv=None):
                 print(f"  not run: {err}")
                 continue
             records += records_for(f"{pname}/{start}", out)
+            traces[f"{pname}/{start}"] = traces_of(out)
+            save_traces(a.json, traces)
     for r in records:
         print(f"{r['name']:24s} {r['baseline']:14s} default {r['gdsmc_s']} s, "
               f"other {r['baseline_s']} s, ratio {r['ratio']}; {r['notes']}")  # fmt: skip

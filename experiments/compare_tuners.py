@@ -192,14 +192,14 @@ def sweep_tuned(cfg: Config, prob, out) -> dict:
 
 def thresholds(out) -> dict:
     """The costs a tuner is timed to (J/J0 ≤ 0.5, ≤ 0.1; CMA-ES's best, its median over
-    seeds, where it ran; within 1% of the best cost any run found)."""
-    import numpy as np
+    seeds, within `H.REACH_RTOL`, where it ran; within 1% of the best cost any run
+    found)."""
 
     j0, res = out["j0"], out["results"]
     best = min(r.best_cost for rs in res.values() for r in rs)
     marks = {"0.5x": 0.5 * j0, "0.1x": 0.1 * j0}
     if "cma-es" in res:
-        marks["CMA-ES best"] = float(np.median([r.best_cost for r in res["cma-es"]]))
+        marks["CMA-ES best"] = H.target(res)
     marks["best +1%"] = 1.01 * best
     return marks
 

@@ -718,6 +718,17 @@ def best_so_far(cost) -> np.ndarray:
     return np.minimum.accumulate(np.where(np.isfinite(c), c, np.inf)) if c.size else c
 
 
+REACH_RTOL = 1e-3
+"""How close to CMA-ES's best cost counts as reaching it: two tuners that found the same
+minimum differ in its last digits (on the arm, LM's 0.032121 and CMA-ES's 0.032120 J0)."""
+
+
+def target(results: dict) -> float:
+    """The cost every tuner is timed to: CMA-ES's best (the median over its seeds) plus
+    `REACH_RTOL` of it."""
+    return (1 + REACH_RTOL) * float(np.median([r.best_cost for r in results["cma-es"]]))
+
+
 def reach(trace: dict, threshold: float) -> tuple[float, float]:
     """(seconds, evaluations) at which the trace's best cost first reached ≤ threshold;
     (inf, inf) if it never did."""
