@@ -78,6 +78,7 @@ _EXPORTS = {
     "relative_noise": "simulate",
     "RK4": "simulate",
     "RKC": "rkc",
+    "AdaptiveRKC": "rkc",
     "Rodas4": "rosenbrock",
     "Rodas5P": "rosenbrock",
     "Saturation": "actuators",
