@@ -77,5 +77,6 @@ nav:
           - Soft robot: soft_robot_results.md
           - Soft robot (--quick): soft_robot_quick_results.md
           - More modules: more_modules_results.md
+          - Tuner showdown: tuners_results.md
   - Performance: performance.md
   - API reference: api.md
