@@ -2,12 +2,11 @@
 rate-limited ramps, the lag's exponential step response (integrated by RK4), the order of a
 chain's stages, the quantizer's rounding, and their refusal of bad parameters."""
 
-import re
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from stage_checks import BAD_VALUES, assert_check_refuses_bad_shapes, assert_refuses_bad_value
 
 from gdsmc.actuators import Chain, Lag, RateLimit, Saturation
 from gdsmc.sensors import Quantizer
@@ -125,27 +124,14 @@ STAGES = [(Saturation, "limit"), (RateLimit, "rate"), (Lag, "tau"), (Quantizer, 
 
 
 @pytest.mark.parametrize("cls, field", STAGES)
-@pytest.mark.parametrize(
-    "value, shown", [(0.0, "0.0"), (-1.0, "-1.0"), (np.nan, "nan"), (np.inf, "inf")]
-)
+@pytest.mark.parametrize("value, shown", BAD_VALUES)
 def test_stages_refuse_non_positive_or_non_finite_parameters(cls, field, value, shown):
-    with pytest.raises(ValueError, match=rf"{cls.__name__}\.{field} must be .*got {shown}"):
-        cls(value)
-    with pytest.raises(
-        ValueError, match=rf"{cls.__name__}\.{field} must be .*got \[1.0, {shown}\]"
-    ):
-        cls(jnp.array([1.0, value]))
+    assert_refuses_bad_value(cls, field, value, shown)
 
 
 @pytest.mark.parametrize("cls, field", STAGES)
 def test_check_refuses_parameters_not_scalar_or_one_per_input(cls, field):
-    cls(1.0).check(2)
-    cls(jnp.ones(2)).check(2)
-    for shape in [(3,), (2, 2)]:
-        with pytest.raises(
-            ValueError, match=rf"{cls.__name__}\.{field} .*got shape {re.escape(str(shape))}"
-        ):
-            cls(jnp.ones(shape)).check(2)
+    assert_check_refuses_bad_shapes(cls, field)
 
 
 def test_chain_refuses_no_stage_or_a_non_stage_and_checks_every_stage():

@@ -4,14 +4,13 @@ high-gain observer's O(ε) error and the extended-state observer's convergence t
 disturbance. No closed loop: each test integrates the estimator's own `derivative` (diffrax,
 tight tolerances) or iterates its `update`."""
 
-import re
-
 import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from stage_checks import BAD_VALUES, assert_check_refuses_bad_shapes, assert_refuses_bad_value
 
 from gdsmc.estimators import (
     DirtyDerivative,
@@ -259,24 +258,11 @@ ESTIMATORS = [
 
 
 @pytest.mark.parametrize("cls, field", ESTIMATORS)
-@pytest.mark.parametrize(
-    "value, shown", [(0.0, "0.0"), (-1.0, "-1.0"), (np.nan, "nan"), (np.inf, "inf")]
-)
+@pytest.mark.parametrize("value, shown", BAD_VALUES)
 def test_estimators_refuse_non_positive_or_non_finite_gains(cls, field, value, shown):
-    with pytest.raises(ValueError, match=rf"{cls.__name__}\.{field} must be .*got {shown}"):
-        cls(value)
-    with pytest.raises(
-        ValueError, match=rf"{cls.__name__}\.{field} must be .*got \[1.0, {shown}\]"
-    ):
-        cls(jnp.array([1.0, value]))
+    assert_refuses_bad_value(cls, field, value, shown)
 
 
 @pytest.mark.parametrize("cls, field", ESTIMATORS)
 def test_estimators_check_refuses_gains_not_scalar_or_per_coordinate(cls, field):
-    cls(1.0).check(2)
-    cls(jnp.ones(2)).check(2)
-    for shape in [(3,), (2, 2)]:
-        with pytest.raises(
-            ValueError, match=rf"{cls.__name__}\.{field} .*got shape {re.escape(str(shape))}"
-        ):
-            cls(jnp.ones(shape)).check(2)
+    assert_check_refuses_bad_shapes(cls, field)
