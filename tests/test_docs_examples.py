@@ -20,6 +20,7 @@ import types
 
 import jax
 import pytest
+from jax.experimental.compilation_cache import compilation_cache
 
 from gdsmc import programs
 
@@ -67,6 +68,10 @@ def isolated_page(tmp_path, monkeypatch):
     yield
     programs.disable_program_cache()
     jax.config.update("jax_compilation_cache_dir", cache_dir)
+    # JAX keeps using a persistent cache once it has been used, whatever the directory
+    # setting says after: without the reset every later compile in this process would
+    # still be written to the page's directory.
+    compilation_cache.reset_cache()
     os.environ.clear()
     os.environ.update(environ)
 
