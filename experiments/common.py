@@ -20,20 +20,18 @@ Floats = tuple[float, ...]
 PairsN = tuple[tuple[float, float], ...]
 
 
+# N modules either from the arrays (N = their length, three by default) or, with
+# `modules`, the same continuum cut into N equal modules (gdsmc.ArmParams.uniform: total
+# mass 1.2 kg, length 0.6 m, stiffness 200 N/m and damping 5/3 N s/m per actuator line;
+# l and g from below; the arrays are then ignored).
 @dataclasses.dataclass(frozen=True)
 class ArmConfig:
-    """The arm (gdsmc.ArmParams; the paper gives no values, these are gdsmc's defaults).
-
-    N modules either from the arrays (N = their length, three by default) or, with
-    `modules`, the same continuum cut into N equal modules (gdsmc.ArmParams.uniform: total
-    mass 1.2 kg, length 0.6 m, stiffness 200 N/m and damping 5/3 N s/m per actuator line;
-    l and g from below; the arrays are then ignored).
-    """
+    """The arm (gdsmc.ArmParams; the paper gives no values, these are gdsmc's defaults)."""
 
     m: Floats = (0.5, 0.4, 0.3)
     """module masses [kg]"""
     I: Floats | None = None
-    """rod inertias [kg m²]; default m l²/12"""
+    """rod inertias [kg m²] (None: m l²/12)"""
     k: PairsN = ((800.0, 800.0), (600.0, 600.0), (400.0, 400.0))
     """springs k[i, a] [N/m]"""
     c: PairsN = ((6.0, 6.0), (5.0, 5.0), (4.0, 4.0))
@@ -47,7 +45,7 @@ class ArmConfig:
     rotation: Literal["as_printed", "absolute"] = "as_printed"
     """rotational kinetic energy: eq 4 as printed, or with absolute rod angles"""
     modules: int | None = None
-    """N: the uniform N-module arm instead of the arrays (default: the arrays)"""
+    """N: the uniform N-module arm instead of the arrays (None: the arrays)"""
 
     @property
     def n_modules(self) -> int:
@@ -98,17 +96,15 @@ class ReferenceConfig:
     """horizon [s]"""
 
 
+# Picked by hand: λ = 5/s gives a 0.2 s error time constant on the surface, well inside
+# the 10 s test; φ = 0.2 keeps the boundary layer smooth; K was raised on each coordinate
+# until the closed loop survived a 20%-perturbed arm (the uncertainty condition, seed 2):
+# K = (20, 20, 20, 0.5, 0.2, 0.1) already beats the spring-model error on paper (Kλ/φ of
+# 500 N/m against 320 N/m on s), but diverges on θ3, which the asymmetric springs of
+# module 3 drive through s3; K = 1 N m on the angles and 50 N on the lengths holds.
 @dataclasses.dataclass(frozen=True)
 class ControllerConfig:
-    """The trial-and-error SMC, the starting point of gradient descent.
-
-    Picked by hand: λ = 5/s gives a 0.2 s error time constant on the surface, well inside
-    the 10 s test; φ = 0.2 keeps the boundary layer smooth; K was raised on each coordinate
-    until the closed loop survived a 20%-perturbed arm (the uncertainty condition, seed 2):
-    K = (20, 20, 20, 0.5, 0.2, 0.1) already beats the spring-model error on paper (Kλ/φ of
-    500 N/m against 320 N/m on s), but diverges on θ3, which the asymmetric springs of
-    module 3 drive through s3; K = 1 N m on the angles and 50 N on the lengths holds.
-    """
+    """The trial-and-error SMC, the starting point of gradient descent."""
 
     lam: Floats = (5.0, 5.0, 5.0, 5.0, 5.0, 5.0)
     """sliding surface slope λ per coordinate [1/s] (see per_coordinate for other N)"""
@@ -121,7 +117,7 @@ class ControllerConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class NoiseConfig:
+class NoiseLevelConfig:
     """The paper's disturbance: band-limited white noise at a level relative to the input
     (gdsmc.relative_noise: std per channel = level × RMS of the undisturbed u)."""
 
@@ -129,6 +125,12 @@ class NoiseConfig:
     """relative level (the paper's 40%)"""
     sample_time: float = 0.005
     """noise sample time Ts [s]"""
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseConfig(NoiseLevelConfig):
+    """The paper's disturbance (as NoiseLevelConfig) from its own PRNG seed."""
+
     seed: int = 1
     """PRNG seed of the noise"""
 
@@ -143,6 +145,12 @@ class UncertaintyConfig:
     """PRNG seed of the perturbed arm"""
 
 
+# Step rules: armijo, plain gradient descent (the paper's eq 51-52) with a backtracking
+# line search (gdsmc.ArmijoDescent; the experiments' documented runs); sgd, fixed-step
+# gradient descent; lm, Levenberg-Marquardt on the cost's residuals
+# (gdsmc.LevenbergMarquardt, tune's default); lbfgs, gdsmc.LBFGS; adam-schedule, adam
+# with a decaying step (gdsmc.ScheduledAdam). learning_rate is the first trial step for
+# armijo and lbfgs and the initial rate for adam-schedule; lm does not use it.
 @dataclasses.dataclass(frozen=True)
 class TuningConfig:
     """Gradient descent on λ and K (gdsmc.tune)."""
@@ -150,14 +158,9 @@ class TuningConfig:
     steps: int = 60
     """iterations"""
     optimizer: Literal["armijo", "sgd", "adam", "lm", "lbfgs", "adam-schedule"] = "armijo"
-    """armijo: plain gradient descent (the paper's eq 51-52) with a backtracking line
-    search (gdsmc.ArmijoDescent; the experiments' documented runs); sgd: fixed-step
-    gradient descent; lm: Levenberg-Marquardt on the cost's residuals
-    (gdsmc.LevenbergMarquardt, tune's default); lbfgs: gdsmc.LBFGS; adam-schedule: adam
-    with a decaying step (gdsmc.ScheduledAdam)"""
+    """step rule (armijo: the paper's descent with a line search; lm: tune's default)"""
     learning_rate: float = 0.5
-    """step size on J/J0 in log-gains (armijo and lbfgs: the first trial step;
-    adam-schedule: the initial rate; lm: unused)"""
+    """step size on J/J0 in log-gains (lm: unused)"""
     damping: float = 1e-3
     """lm: the initial damping μ (gdsmc.LevenbergMarquardt.damping)"""
     memory: int = 10
@@ -207,11 +210,19 @@ class OutputConfig:
     """Where results go."""
 
     dir: Annotated[str | None, tyro.conf.arg(aliases=("--out",))] = None
-    """run directory (default runs/<script>-<timestamp>)"""
+    """run directory (None: runs/<script>-<timestamp>)"""
     overwrite: Annotated[bool, tyro.conf.arg(aliases=("--overwrite",))] = False
     """replace an existing run directory"""
     cache: bool = True
     """use JAX's persistent compilation cache (under the user's cache dir)"""
+    format: tuple[Literal["png", "pdf", "svg"], ...] = ("png",)
+    """figure file formats (each figure is written once per format)"""
+    dpi: int = 200
+    """raster resolution of PNG figures [dots per inch]"""
+
+    def check(self):
+        check(len(self.format) >= 1, "output.format", self.format, "needs at least one format")
+        check(self.dpi >= 150, "output.dpi", self.dpi, "must be >= 150")
 
 
 def for_modules(cfg):
@@ -342,15 +353,44 @@ def resolve_out(output: OutputConfig, script: str) -> pathlib.Path:
 
 class RunDir:
     """Build a run directory in a temporary sibling and rename it into place at the end,
-    so an interrupted run leaves nothing half-written."""
+    so an interrupted run leaves nothing half-written. Figures go through `figure`, in the
+    formats and resolution of `output` (an `OutputConfig`)."""
 
-    def __init__(self, out: pathlib.Path):
+    def __init__(self, out: pathlib.Path, output: OutputConfig | None = None, command=""):
         self.out = out
+        self.output = OutputConfig() if output is None else output
+        self.command = command
         out.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
 
     def path(self, name: str) -> pathlib.Path:
         return self.tmp / name
+
+    def figure(self, fig, name: str):
+        """Write `fig` as `name` (a stem, or a file name whose suffix is dropped) in every
+        format of `output.format`, then close it."""
+        import matplotlib.pyplot as plt
+
+        stem = pathlib.Path(name).stem
+        for fmt in self.output.format:
+            fig.savefig(self.path(f"{stem}.{fmt}"), dpi=self.output.dpi)
+        plt.close(fig)
+
+    def write_results(self, markdown: str, quick: bool = False) -> str:
+        """results.md: `markdown` with the command that made it under its title (and
+        whether it was `--quick`); returns the text written."""
+        made = (
+            f"Made by `{self.command}`" + (" (`--quick`)" if quick else "")
+            + " (the full config in config.json; `--config config.json` reruns it)."
+        )  # fmt: skip
+        if markdown.startswith("# "):  # under the title
+            head, _, rest = markdown.partition("\n")
+            text = f"{head}\n\n{made}\n{rest}"
+        else:
+            text = f"{made}\n\n{markdown}"
+        text = text.rstrip() + "\n"
+        self.path("results.md").write_text(text)
+        return text
 
     def write_json(self, name: str, obj):
         self.path(name).write_text(json.dumps(jsonable(obj), indent=2, allow_nan=False) + "\n")
@@ -448,7 +488,9 @@ def experiment(
        then whatever `write(cfg, out, run_dir)` writes.
     """
     t_start = time.perf_counter()
-    cfg = resolve(load_config(config_cls, sys.argv[1:] if argv is None else argv))
+    argv = sys.argv[1:] if argv is None else list(argv)
+    cfg = resolve(load_config(config_cls, argv))
+    cfg.output.check()
     out_dir = resolve_out(cfg.output, script)
     if before_jax is not None:
         before_jax(cfg)
@@ -458,7 +500,7 @@ def experiment(
     if cfg.output.cache:
         enable_compilation_cache()
     out = run(cfg)
-    run_dir = RunDir(out_dir)
+    run_dir = RunDir(out_dir, cfg.output, command_line(config_cls, argv))
     try:
         run_dir.write_json("config.json", {"config": cfg, "versions": versions()})
         write(cfg, out, run_dir)
@@ -467,6 +509,14 @@ def experiment(
         run_dir.abort()
         raise
     return Experiment(cfg, out_dir, out, t_start)
+
+
+def command_line(config_cls, argv) -> str:
+    """The shell command of a run: `python experiments/<the config's script> <argv>`."""
+    import shlex
+
+    script = pathlib.Path(sys.modules[config_cls.__module__].__file__).name
+    return shlex.join(["python", f"experiments/{script}", *argv])
 
 
 def cli(main):
@@ -536,10 +586,28 @@ def sweep_table(results: dict, labels: dict) -> list[str]:
     return lines
 
 
-def sweep_boxes(file, arrays, labels: dict, levels, metric, *, ylabel, title, scale, rotation=0):
-    """A PNG at `file`: one panel per noise level, a box per controller (in `labels`' order)
-    of `metric` over its ok samples (`sweep_levels`' arrays), its failures under its tick;
-    `scale`: the value axis' `set_yscale` keywords."""
+def log_ticks(ax):
+    """Enough labels on a log y axis that spans less than two decades: ticks at 1, 2 and 5
+    times each power of ten, written as plain numbers."""
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, LogLocator
+
+    if ax.get_yscale() != "log":
+        return
+    lo, hi = ax.get_ylim()
+    if hi / lo < 100:
+        ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0), numticks=30))
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(plt.NullFormatter())
+
+
+def sweep_boxes(
+    save, figure, arrays, labels: dict, levels, metric, *, ylabel, title, scale, rotation=0
+):
+    """The figure `figure`, written by `save(fig, figure)` (`RunDir.figure`): one panel per
+    noise level, a box per controller (in `labels`' order) of `metric` over its ok samples
+    (`sweep_levels`' arrays), its failures under its tick; `scale`: the value axis'
+    `set_yscale` keywords."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -563,10 +631,10 @@ def sweep_boxes(file, arrays, labels: dict, levels, metric, *, ylabel, title, sc
             ticks.append(f"{label}\n{int((~ok).sum())} failed")
         ax.boxplot(data, showfliers=True)
         ax.set_yscale(**scale)
+        log_ticks(ax)
         ax.grid(True, which="major", axis="y", alpha=0.3)
         ax.set_xticks(range(1, len(labels) + 1), ticks, rotation=rotation)
         ax.set_title(f"noise level {level:g}")
     axes[0][0].set_ylabel(ylabel)
     fig.suptitle(title)
-    fig.savefig(file, dpi=110)
-    plt.close(fig)
+    save(fig, figure)

@@ -6,7 +6,8 @@ noise-free arm (the paper's protocol), then evaluated untouched: `nominal`, `noi
 band-limited input noise), `uncertain` (a ±20% perturbed arm, nominal model) and a
 Monte-Carlo sweep (perturbed arms with fresh noise).
 
-    python experiments/compare_controllers.py [--quick] [--out DIR] [--steps 30] ...
+    python experiments/compare_controllers.py [--quick] [--out DIR] [--tuning.steps 30]
+        [--families 'paper SMC' PID-SMC] [--workers 2] ...
 
 Writes config.json, metrics.json, results.md and figures (tracking, control signals with a
 zoom, box plots over the sweep, tuning convergence) to a run directory.
@@ -18,7 +19,15 @@ import dataclasses
 import time
 
 import common
-from common import ArmConfig, OutputConfig, ReferenceConfig, check, finite_positive
+from common import (
+    ArmConfig,
+    NoiseLevelConfig,
+    OutputConfig,
+    ReferenceConfig,
+    TuningConfig,
+    check,
+    finite_positive,
+)
 
 FAMILIES = (
     "paper SMC",
@@ -32,31 +41,34 @@ CONDITIONS = ("nominal", "noise", "uncertain")
 
 
 @dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """The uncertain condition and the Monte-Carlo sweep."""
+
+    n: int = 30
+    """Monte-Carlo samples per controller (a perturbed arm and fresh noise each)"""
+    uncertainty: float = 0.2
+    """relative half-width of the arm perturbation (the uncertain condition and the sweep)"""
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     """Compare the SMC family: hand-picked gains, the same exact-gradient tuning budget,
     nominal / 40% noise / ±20% arm and a Monte-Carlo sweep."""
 
     arm: ArmConfig = ArmConfig()
     reference: ReferenceConfig = ReferenceConfig()
-    output: OutputConfig = OutputConfig()
-    steps: int = 30
-    """gradient-descent iterations per controller (gdsmc.tune's default step rule)"""
-    noise_level: float = 0.4
-    """input noise: std per channel = level × RMS of the paper SMC's nominal u"""
-    noise_sample_time: float = 0.005
-    """noise sample time [s]"""
-    uncertainty: float = 0.2
-    """relative half-width of the arm perturbation (uncertain condition and sweep)"""
-    sweep: int = 30
-    """Monte-Carlo samples per controller (perturbed arm and fresh noise each)"""
+    families: tuple[str, ...] = FAMILIES
+    """the families to run (names as in the results table)"""
+    tuning: TuningConfig = TuningConfig(steps=30)
+    noise: NoiseLevelConfig = NoiseLevelConfig()
+    sweep: SweepConfig = SweepConfig()
     save_dt: float = 0.001
-    """save grid of the evaluation runs [s] (the chattering index depends on it: 1 ms
-    resolves the noise's 5 ms samples)"""
+    """save grid of the evaluation runs [s] (1 ms resolves the noise's 5 ms samples)"""
     seed: int = 0
-    """PRNG seed (noise, perturbed arms)"""
-    jobs: int = 0
-    """families run side by side on host threads (0: the cores, `gdsmc.parallel.default_workers`);
-    the numbers do not depend on it"""
+    """PRNG seed of the noise, the perturbed arm and the sweep"""
+    workers: int = 0
+    """families run side by side on host threads (0: the cores)"""
+    output: OutputConfig = OutputConfig()
     quick: bool = False
     """the same protocol, smaller: 2 s horizon, 4 tuning steps, 6 sweep samples"""
 
@@ -67,17 +79,21 @@ def resolve(cfg: Config) -> Config:
         cfg = dataclasses.replace(
             cfg,
             reference=dataclasses.replace(cfg.reference, t1=min(cfg.reference.t1, 2.0)),
-            steps=min(cfg.steps, 4),
-            sweep=min(cfg.sweep, 6),
+            tuning=dataclasses.replace(cfg.tuning, steps=min(cfg.tuning.steps, 4)),
+            sweep=dataclasses.replace(cfg.sweep, n=min(cfg.sweep.n, 6)),
         )
+    unknown = [f for f in cfg.families if f not in FAMILIES]
+    check(not unknown, "families", unknown, f"unknown; choose from {list(FAMILIES)}")
+    check(len(cfg.families) >= 1, "families", cfg.families, "needs at least one family")
     finite_positive("reference.t1", cfg.reference.t1)
-    check(cfg.steps >= 0, "steps", cfg.steps, "must be >= 0")
-    check(cfg.noise_level >= 0, "noise_level", cfg.noise_level, "must be >= 0")
-    finite_positive("noise_sample_time", cfg.noise_sample_time)
-    check(0 <= cfg.uncertainty < 1, "uncertainty", cfg.uncertainty, "must be in [0, 1)")
-    check(cfg.sweep >= 1, "sweep", cfg.sweep, "must be >= 1")
+    check(cfg.tuning.steps >= 0, "tuning.steps", cfg.tuning.steps, "must be >= 0")
+    check(cfg.noise.level >= 0, "noise.level", cfg.noise.level, "must be >= 0")
+    finite_positive("noise.sample_time", cfg.noise.sample_time)
+    u = cfg.sweep.uncertainty
+    check(0 <= u < 1, "sweep.uncertainty", u, "must be in [0, 1)")
+    check(cfg.sweep.n >= 1, "sweep.n", cfg.sweep.n, "must be >= 1")
     finite_positive("save_dt", cfg.save_dt)
-    check(cfg.jobs >= 0, "jobs", cfg.jobs, "must be >= 0")
+    check(cfg.workers >= 0, "workers", cfg.workers, "must be >= 0")
     return cfg
 
 
@@ -208,7 +224,7 @@ def setup(cfg: Config) -> _Setup:
     # One disturbance for every controller: 40% of the paper SMC's nominal u RMS (the
     # time RMS over [0, t1], gdsmc.relative_noise's rule).
     noise = gdsmc.relative_noise(
-        arm, families()["paper SMC"][0], ref, t1, cfg.noise_level, cfg.noise_sample_time, k_noise
+        arm, families()["paper SMC"][0], ref, t1, cfg.noise.level, cfg.noise.sample_time, k_noise
     )
     return _Setup(
         arm=arm,
@@ -216,8 +232,8 @@ def setup(cfg: Config) -> _Setup:
         t1=t1,
         std=noise.std,
         noise=noise,
-        uncertain=arm.perturbed(k_arm, cfg.uncertainty),
-        sweep_keys=jax.random.split(k_sweep, cfg.sweep),
+        uncertain=arm.perturbed(k_arm, cfg.sweep.uncertainty),
+        sweep_keys=jax.random.split(k_sweep, cfg.sweep.n),
         ts=np.linspace(0.0, t1, int(round(t1 / cfg.save_dt)) + 1),
     )
 
@@ -232,12 +248,12 @@ def run_family(cfg: Config, s: _Setup, name: str) -> dict:
 
     t = time.perf_counter()
     start, paths = families()[name]
-    print(f"{name}: tuning {', '.join(paths)} ({cfg.steps} steps)...", flush=True)
-    # The step rule the documented comparison was made with (tune's default before
-    # Levenberg-Marquardt), so that docs/compare_results.md reproduces.
+    print(f"{name}: tuning {', '.join(paths)} ({cfg.tuning.steps} steps)...", flush=True)
+    # tuning.optimizer's default, armijo, is the step rule the documented comparison was
+    # made with (tune's default before Levenberg-Marquardt): docs/compare_results.md.
     result = gdsmc.tune(
-        s.arm, start, s.ref, s.t1, tunable=paths, steps=cfg.steps, progress=False,
-        optimizer=gdsmc.ArmijoDescent(),
+        s.arm, start, s.ref, s.t1, tunable=paths, steps=cfg.tuning.steps, progress=False,
+        optimizer=cfg.tuning.build(), gradient=cfg.tuning.gradient,
     )  # fmt: skip
     tuned, history = result.best, np.asarray(result.history["cost"])
     res, trajs = {}, {}
@@ -250,8 +266,8 @@ def run_family(cfg: Config, s: _Setup, name: str) -> dict:
     rows = []
     for k in s.sweep_keys:
         k_p, k_n = jax.random.split(k)
-        sample_noise = gdsmc.noise_for_std(s.std, cfg.noise_sample_time, k_n)
-        plant = s.arm.perturbed(k_p, cfg.uncertainty)
+        sample_noise = gdsmc.noise_for_std(s.std, cfg.noise.sample_time, k_n)
+        plant = s.arm.perturbed(k_p, cfg.sweep.uncertainty)
         rows.append(evaluate(s.arm, tuned, s.ref, s.t1, plant, sample_noise, s.ts)[1])
     elapsed = time.perf_counter() - t
     print(f"{name}: done in {elapsed:.1f} s; J/J0 {history.min() / history[0]:.3f}", flush=True)
@@ -266,23 +282,19 @@ def run_family(cfg: Config, s: _Setup, name: str) -> dict:
 
 
 def run(cfg: Config) -> dict:
-    """Every family, `cfg.jobs` side by side (host threads: one family's programs compile
-    and run while another's do; each family's `timings` entry is its own wall time, so
-    with jobs > 1 they overlap)."""
+    """Every family of `cfg.families`, `cfg.workers` side by side (host threads: one
+    family's programs compile and run while another's do; each family's `timings` entry is
+    its own wall time, so with workers > 1 they overlap)."""
     import gdsmc
 
     s = setup(cfg)
-    jobs = cfg.jobs or gdsmc.parallel.default_workers()
-    done = dict(
-        zip(
-            FAMILIES,
-            gdsmc.parallel.thread_map(lambda name: run_family(cfg, s, name), FAMILIES, jobs),
-            strict=True,
-        )
-    )
-    out = {"ref": s.ref, "t1": s.t1, "jobs": jobs}
+    workers = cfg.workers or gdsmc.parallel.default_workers()
+    names = cfg.families
+    runs = gdsmc.parallel.thread_map(lambda name: run_family(cfg, s, name), names, workers)
+    done = dict(zip(names, runs, strict=True))
+    out = {"ref": s.ref, "t1": s.t1, "workers": workers, "families": names}
     for part in ("tuned", "history", "results", "trajs", "sweep", "timings"):
-        out[part] = {name: done[name][part] for name in FAMILIES}
+        out[part] = {name: done[name][part] for name in names}
     return out
 
 
@@ -296,20 +308,21 @@ def _fmt(x, digits=3):
 
 
 def results_markdown(cfg: Config, out: dict) -> str:
-    n = cfg.sweep
+    n = cfg.sweep.n
     lines = [
         "# The SMC family on the step test",
         "",
-        f"{out['t1']:g} s step test; every controller tuned by {cfg.steps} steps of "
-        "`gdsmc.tune` (its default step rule, exact forward-mode gradients) on the certain "
-        f"arm, then: nominal, {100 * cfg.noise_level:g}% input noise, a "
-        f"±{100 * cfg.uncertainty:g}% arm; Monte-Carlo: {n} perturbed arms with fresh noise.",
+        f"{out['t1']:g} s step test; every controller tuned by {cfg.tuning.steps} steps of "
+        f"`gdsmc.tune` (step rule `{cfg.tuning.optimizer}`, {cfg.tuning.gradient} exact "
+        f"gradients) on the certain arm, then: nominal, {100 * cfg.noise.level:g}% input "
+        f"noise, a ±{100 * cfg.sweep.uncertainty:g}% arm; Monte-Carlo: {n} perturbed arms "
+        "with fresh noise.",
         "",
         "| controller | condition | RMS error | overshoot % | settling [s] | chattering "
         "[N/s] | effort [N² s] | J/J0 tuned |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for name in FAMILIES:
+    for name in out["families"]:
         for cond in CONDITIONS:
             r = out["results"][name][cond]
             if not r["ok"]:
@@ -328,7 +341,7 @@ def results_markdown(cfg: Config, out: dict) -> str:
         "| controller | failures | RMS error | chattering [N/s] | overshoot % |",
         "|---|---|---|---|---|",
     ]
-    for name in FAMILIES:
+    for name in out["families"]:
         s = out["sweep"][name]
         ok = s["ok"].astype(bool)
 
@@ -346,7 +359,7 @@ def results_markdown(cfg: Config, out: dict) -> str:
             f"{pct('chattering_index')} | {pct('overshoot_pct')} |"
         )
     lines += ["", "Tuned parameters (per coordinate s1 s2 s3 θ1 θ2 θ3):", ""]
-    for name in FAMILIES:
+    for name in out["families"]:
         lines.append(f"- {name}: " + "; ".join(f"{k} {v}" for k, v in _gains(out, name).items()))
     lines.append("")
     return "\n".join(lines)
@@ -369,7 +382,7 @@ def _gains(out, name):
     return g
 
 
-def figures(out, path):
+def figures(out, save):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -381,7 +394,7 @@ def figures(out, path):
 
     fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharex=True, constrained_layout=True)
     fig.suptitle("Tracking error after tuning, nominal arm (the 2 cm / 0.2 rad step at t = 0)")
-    for name in FAMILIES:
+    for name in out["families"]:
         tr = out["trajs"][name]["nominal"]
         ts, e = np.asarray(tr.ts), np.asarray(tr.e)
         for j, ax in enumerate(axes.ravel()):
@@ -393,8 +406,7 @@ def figures(out, path):
     for ax in axes[1]:
         ax.set_xlabel("time [s]")
     axes[0, 0].legend(fontsize=8)
-    fig.savefig(path("tracking.png"), dpi=110)
-    plt.close(fig)
+    save(fig, "tracking.png")
 
     # Control signals: actuator F13 (module 3, whose θ3 is the most sensitive) without
     # noise over the first second, under noise, and a 0.1 s zoom on the saved samples.
@@ -403,7 +415,7 @@ def figures(out, path):
     )
     fig.suptitle(f"Actuator F13: nominal, and under {100 * out['noise_level']:g}% input noise")
     t_zoom = (0.5 * out["t1"], 0.5 * out["t1"] + 0.1)
-    for name in FAMILIES:
+    for name in out["families"]:
         tr = out["trajs"][name]["nominal"]
         ts, F = np.asarray(tr.ts), np.asarray(tr.F)[:, 4]
         sel = ts <= 1.0
@@ -421,8 +433,7 @@ def figures(out, path):
     for ax in (clean, full, zoom):
         ax.set_xlabel("time [s]")
     clean.legend(fontsize=7)
-    fig.savefig(path("control.png"), dpi=110)
-    plt.close(fig)
+    save(fig, "control.png")
 
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.5), constrained_layout=True)
     fig.suptitle(f"Monte-Carlo sweep: {out['n_sweep']} perturbed arms with fresh noise")
@@ -430,17 +441,17 @@ def figures(out, path):
         (axes[0], "rms_error", "RMS error [m, rad]"),
         (axes[1], "chattering_index", "chattering index [N/s]"),
     ):
-        data = [out["sweep"][n][metric][out["sweep"][n]["ok"].astype(bool)] for n in FAMILIES]
+        names = out["families"]
+        data = [out["sweep"][n][metric][out["sweep"][n]["ok"].astype(bool)] for n in names]
         ax.boxplot(data, whis=(5, 95))
-        ax.set_xticks(range(1, len(FAMILIES) + 1), [n.replace(" + ", "\n+ ") for n in FAMILIES])
+        ax.set_xticks(range(1, len(names) + 1), [n.replace(" + ", "\n+ ") for n in names])
         ax.tick_params(axis="x", labelsize=7)
         ax.set_ylabel(label)
         ax.set_yscale("log")
-    fig.savefig(path("sweep_boxplots.png"), dpi=110)
-    plt.close(fig)
+    save(fig, "sweep_boxplots.png")
 
     fig, ax = plt.subplots(figsize=(6.5, 4.2), constrained_layout=True)
-    for name in FAMILIES:
+    for name in out["families"]:
         h = out["history"][name]
         style = "--" if name == "PID-SMC" else "-"
         ax.plot(np.arange(h.size), h, ".", ls=style, color=colors[name], label=name)
@@ -449,23 +460,22 @@ def figures(out, path):
     ax.set_yscale("log")
     ax.set_title("Tuning convergence (exact gradients, same budget)")
     ax.legend(fontsize=7)
-    fig.savefig(path("convergence.png"), dpi=110)
-    plt.close(fig)
+    save(fig, "convergence.png")
 
 
 def write(cfg: Config, out: dict, run_dir):
     """The figures, metrics.json and results.md."""
-    out["noise_level"], out["n_sweep"] = cfg.noise_level, cfg.sweep
-    figures(out, run_dir.path)
+    out["noise_level"], out["n_sweep"] = cfg.noise.level, cfg.sweep.n
+    figures(out, run_dir.figure)
     metrics = {
         "results": out["results"],
         "sweep": out["sweep"],
-        "tuning": {n: out["history"][n] for n in FAMILIES},
-        "tuned": {n: _gains(out, n) for n in FAMILIES},
+        "tuning": {n: out["history"][n] for n in out["families"]},
+        "tuned": {n: _gains(out, n) for n in out["families"]},
         "timings": out["timings"],
     }
     run_dir.write_json("metrics.json", metrics)
-    run_dir.path("results.md").write_text(results_markdown(cfg, out))
+    run_dir.write_results(results_markdown(cfg, out), cfg.quick)
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -7,6 +7,15 @@ Problems: (a) the paper's arm, 12 gains, 3 s step, nominal; (b) the same on 4 pe
 noisy arms per evaluation; (c) fast-terminal + exponential, 30 parameters; (d) the N = 12
 arm, 48 gains; each from the poor start and the trial-and-error start.
 
+`--quick`: problem (a) from the poor start, 1 seed, 1 s horizon, 21 saves, 5,000 solver
+steps, 40 evaluations or 120 s per tuner, programs shared (and populations of 25, the
+finite-difference gradient's points, so the three share one batch program), 8 sweep
+samples. `budget.evaluations` counts a value with its exact gradient as one, a
+finite-difference gradient as 2P + 1, a population as its size. `max_steps` (10x on the
+noisy robust problem) keeps a runaway trial from eating a budget. `fresh_compile` clears
+JAX's in-memory caches before each run, so each pays its compilation (with output.cache
+off, every run compiles from scratch); off, later runs reuse programs.
+
     python experiments/compare_tuners.py [--quick] [--out DIR] [--seeds 5]
         [--budget.seconds 300] [--problems arm robust] [--tuners default adam cma-es] ...
 
@@ -22,7 +31,6 @@ problem, one seed, tiny budgets, 1 s horizon) a few minutes.
 from __future__ import annotations
 
 import dataclasses
-import sys
 from typing import Literal
 
 import common
@@ -41,8 +49,7 @@ class BudgetConfig:
     seconds: float = 300.0
     """wall time [s], the run's compilation included"""
     evaluations: int = 20_000
-    """evaluations of J (a value with its exact gradient counts one, a finite-difference
-    gradient 2P + 1, a population its size)"""
+    """evaluations of J (a finite-difference gradient counts 2P + 1, a population its size)"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,20 +83,15 @@ class Config:
     saves: int = 101
     """saved points on [0, t1]: the cost's time average is over them"""
     max_steps: int = 20_000
-    """a solve past this many steps fails (10x for the noisy robust problem): a runaway
-    trial cannot eat a budget (harness `problem`)"""
+    """a solve past this many steps fails (10x on the noisy robust problem)"""
     budget: BudgetConfig = BudgetConfig()
     settings: H.Settings = H.Settings()
     fresh_compile: bool = True
-    """clear JAX's in-memory caches before each run, so each pays its compilation (with
-    output.cache off, every run compiles from scratch); off: later runs reuse programs"""
+    """clear JAX's in-memory caches before each run, so each pays its compilation"""
     sweep: SweepConfig = SweepConfig()
     output: OutputConfig = OutputConfig(cache=False)
     quick: bool = False
-    """the same protocol, tiny: problem (a) from the poor start, 1 seed, 1 s horizon, 21
-    saves, 5,000 solver steps, 40 evaluations or 120 s per tuner, programs shared (and
-    populations of 25, the finite-difference gradient's points, so the three share one
-    batch program), 8 sweep samples"""
+    """the same protocol, tiny (problem (a), poor start, 1 seed, 1 s; see docs/tuners.md)"""
 
 
 def resolve(cfg: Config) -> Config:
@@ -251,14 +253,13 @@ def _sweep_cells(summary) -> list[str]:
     return [rms, f"{failed} / {failed + ok}"]
 
 
-def results_markdown(cfg: Config, result: dict, command: str) -> str:
+def results_markdown(cfg: Config, result: dict) -> str:
     labels = {n: H.TUNERS[n].label for n in result["tuners"]}
     b = cfg.budget
     lines = [
         "# Tuner showdown",
         "",
-        f"Made by `{command}` (the full config in config.json; `--config config.json` "
-        "reruns it). Budget per run: "
+        "Budget per run: "
         f"{b.seconds:g} s or {b.evaluations} evaluations; {cfg.seeds} seed(s); "
         f"t1 = {cfg.t1:g} s, {cfg.saves} saves; "
         f"fresh compile per run: {cfg.fresh_compile}; persistent caches: {cfg.output.cache}.",
@@ -287,7 +288,7 @@ def results_markdown(cfg: Config, result: dict, command: str) -> str:
 # --- figures ------------------------------------------------------------------------------------
 
 
-def figures(cfg: Config, result: dict, path):
+def figures(cfg: Config, result: dict, save):
     """cost_vs_time.png and cost_vs_evaluations.png: best J/J0 so far, median (line) and
     range (band) over seeds, each run's end a dot, a panel per problem (columns) and start
     (rows)."""
@@ -320,8 +321,7 @@ def figures(cfg: Config, result: dict, path):
             (ax.get_legend_handles_labels() for ax in axes.flat), key=lambda h: len(h[0])
         )
         fig.legend(handles, labels, loc="outside right center", fontsize=8)
-        fig.savefig(path(fname), dpi=110)
-        plt.close(fig)
+        save(fig, fname)
 
 
 def _panel(ax, out, axis, names, colors):
@@ -383,24 +383,18 @@ def metrics(result: dict) -> dict:
     return {"cases": cases, **{k: result[k] for k in keys}}
 
 
-def write(cfg: Config, result: dict, run_dir, command: str):
+def write(cfg: Config, result: dict, run_dir):
     import numpy as np
 
     with open(run_dir.path("traces.npz"), "wb") as f:
         np.savez(f, **traces(result))
     run_dir.write_json("metrics.json", metrics(result))
-    result["markdown"] = results_markdown(cfg, result, command)
-    run_dir.path("results.md").write_text(result["markdown"])
-    figures(cfg, result, run_dir.path)
+    result["markdown"] = run_dir.write_results(results_markdown(cfg, result), cfg.quick)
+    figures(cfg, result, run_dir.figure)
 
 
 def main(argv: list[str] | None = None) -> dict:
-    args = sys.argv[1:] if argv is None else list(argv)
-    command = " ".join(["python experiments/compare_tuners.py", *args])
-    exp = common.experiment(
-        Config, args, "tuners", resolve=resolve, run=run,
-        write=lambda cfg, out, run_dir: write(cfg, out, run_dir, command),
-    )  # fmt: skip
+    exp = common.experiment(Config, argv, "tuners", resolve=resolve, run=run, write=write)
     print()
     print(exp.out["markdown"])
     exp.report({}, " (config.json, traces.npz, metrics.json, results.md, figures)")

@@ -8,6 +8,13 @@ encoders, the velocity estimated from the measured positions (`LevantDifferentia
 ±20% arms. Then the same controllers tuned *in* the digital loop by exact gradients, and
 the implicit discrete-time SMC (`ImplicitRate`).
 
+Settings, in full: `hardware.saturation` is a multiple of the largest force that holds
+the arm at rest at the step's target (gravity and springs); every actuator gets the same
+limit. `hardware.levant_margin` sizes Levant's L = margin × the largest |q̈| per coordinate
+over the continuous trial-and-error loop's run (Levant's condition L ≥ sup |f̈|: exact
+differentiation of that loop's positions; the discrete differentiator then switches by
+T λ0 L per sample, and the digital loop's own oscillations can exceed the bound).
+
     python experiments/digital_controller.py [--quick] [--out DIR] [--rates 1000 250] ...
 
 Writes config.json, metrics.json, results.md and figures: tracking.png, control.png (with
@@ -54,13 +61,9 @@ class HardwareConfig:
     angle_resolution: float = 2 * math.pi / 2**14
     """encoder resolution on the bend angles [rad]: a 14-bit absolute encoder"""
     saturation: float = 2.0
-    """actuator limit, as a multiple of the largest force that holds the arm at the
-    step's target (gravity and springs, at rest): every actuator gets the same limit"""
+    """actuator limit, a multiple of the largest force holding the arm at the target"""
     levant_margin: float = 1.0
-    """Levant's L = margin × the largest |q̈| per coordinate over the continuous
-    trial-and-error loop's run (Levant's condition L ≥ sup |f̈|: exact differentiation of
-    that loop's positions; the discrete differentiator then switches by T λ0 L per sample,
-    and the digital loop's own oscillations can exceed the bound)"""
+    """Levant's L = margin × sup |q̈| of the continuous loop, per coordinate"""
     dirty_tau: float = 2.0
     """the dirty derivative's τ, in samples"""
 
@@ -89,8 +92,7 @@ class Config:
     solver: SolverConfig = SolverConfig()
     output: OutputConfig = OutputConfig()
     quick: bool = False
-    """the same protocol, smaller: the slowest rate only, 1 s horizon, 2 tuning steps, 4
-    sweep samples"""
+    """the same protocol, smaller: the slowest rate, 1 s, 2 tuning steps, 4 samples"""
 
 
 def resolve(cfg: Config) -> Config:
@@ -298,14 +300,10 @@ def label(name: str) -> str:
     return LABELS[name]
 
 
-def results_markdown(cfg: Config, out: dict, command: str) -> str:
+def results_markdown(cfg: Config, out: dict) -> str:
     hw, h = out["hw"], cfg.hardware
     lines = [
         "# The paper's SMCs on a digital loop",
-        "",
-        f"Made by `{command}`"
-        + (" (`--quick`)" if cfg.quick else "")
-        + " (the full config in config.json).",
         "",
         f"Step test {cfg.reference.t1:g} s. Digital loops at {', '.join(f'{r:g}' for r in h.rates)}"
         f" Hz, delay {h.delay:g} sample; encoders {h.length_resolution:g} m and "
@@ -360,19 +358,19 @@ def _traj(out, name, loop_name, level="0", est="levant"):
     return out["trajs"].get((name, loop_name, "true" if loop_name == "continuous" else est, level))
 
 
-def figures(cfg: Config, out: dict, path) -> None:
+def figures(cfg: Config, out: dict, save) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    _tracking(cfg, out, path, plt)
-    _control(cfg, out, path, plt)
-    _velocity(cfg, out, path, plt)
-    _sweep_boxes(cfg, out, path, plt)
+    _tracking(cfg, out, save, plt)
+    _control(cfg, out, save, plt)
+    _velocity(cfg, out, save, plt)
+    _sweep_boxes(cfg, out, save, plt)
 
 
-def _tracking(cfg, out, path, plt):
+def _tracking(cfg, out, save, plt):
     """θ of the last module (the hardest coordinate) and s1, per loop, both controllers."""
     import numpy as np
 
@@ -393,11 +391,10 @@ def _tracking(cfg, out, path, plt):
         axes[1, col].set_xlabel("time [s]")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle("Tracking error, noise-free, Levant velocity estimate on the digital loops")
-    fig.savefig(path("tracking.png"), dpi=150)
-    plt.close(fig)
+    save(fig, "tracking.png")
 
 
-def _control(cfg, out, path, plt):
+def _control(cfg, out, save, plt):
     """The commanded F of the last module's first actuator, per loop (GD-SMC), with a zoom
     on the first 50 ms after t = 0.2 s, where a chattering command shows its samples."""
     import numpy as np
@@ -420,11 +417,10 @@ def _control(cfg, out, path, plt):
         for ax in axes[:, col]:
             ax.grid(True, alpha=0.3)
     axes[0, 0].legend(fontsize=8)
-    fig.savefig(path("control.png"), dpi=150)
-    plt.close(fig)
+    save(fig, "control.png")
 
 
-def _velocity(cfg, out, path, plt):
+def _velocity(cfg, out, save, plt):
     """The velocity the controller used against the true one, last module's θ, at the
     slowest rate, each estimator, noise-free and noisy (GD-SMC)."""
     import numpy as np
@@ -447,11 +443,10 @@ def _velocity(cfg, out, path, plt):
     for ax in axes[-1]:
         ax.set_xlabel("time [s]")
     axes[0, 0].legend(fontsize=8)
-    fig.savefig(path("velocity.png"), dpi=150)
-    plt.close(fig)
+    save(fig, "velocity.png")
 
 
-def _sweep_boxes(cfg, out, path, plt):
+def _sweep_boxes(cfg, out, save, plt):
     import numpy as np
 
     fig, axes = plt.subplots(1, len(ESTIMATORS), figsize=(6 * len(ESTIMATORS), 4.5),
@@ -472,29 +467,20 @@ def _sweep_boxes(cfg, out, path, plt):
         ax.grid(True, axis="y", which="both", alpha=0.3)
     axes[0, 0].set_ylabel("RMS error (true state)")
     fig.suptitle(f"±{cfg.sweep.uncertainty:.0%} arms ({cfg.sweep.n} samples)")
-    fig.savefig(path("sweep_rms_error.png"), dpi=150)
-    plt.close(fig)
+    save(fig, "sweep_rms_error.png")
 
 
 # --- files -------------------------------------------------------------------------------------
 
 
-def write(cfg: Config, out: dict, run_dir, command: str):
+def write(cfg: Config, out: dict, run_dir):
     run_dir.write_json("metrics.json", metrics(out))
-    out["markdown"] = results_markdown(cfg, out, command)
-    run_dir.path("results.md").write_text(out["markdown"])
-    figures(cfg, out, run_dir.path)
+    out["markdown"] = run_dir.write_results(results_markdown(cfg, out), cfg.quick)
+    figures(cfg, out, run_dir.figure)
 
 
 def main(argv: list[str] | None = None) -> dict:
-    import sys
-
-    args = sys.argv[1:] if argv is None else list(argv)
-    command = " ".join(["python experiments/digital_controller.py", *args])
-    exp = common.experiment(
-        Config, args, "digital", resolve=resolve, run=run,
-        write=lambda cfg, out, run_dir: write(cfg, out, run_dir, command),
-    )  # fmt: skip
+    exp = common.experiment(Config, argv, "digital", resolve=resolve, run=run, write=write)
     print()
     print(exp.out["markdown"])
     exp.report({}, " (config.json, metrics.json, results.md, figures)")

@@ -15,6 +15,10 @@ A run directory with config.json, metrics.json, results.md and four figures: the
 shape at a few instants for two N side by side, the tip error against time, the tuned
 gains against N, and the convergence plot.
 
+`--quick`: N = 3, 6 (convergence to 24), 1 s, 2 tuning steps with the finite-difference
+gradient (one vmapped forward solve to compile, where the exact gradients' compilation
+alone is minutes at N = 6 on 2 cores).
+
     python experiments/more_modules.py [--quick] [--out DIR] [--modules 3 6 12 24] ...
 """
 
@@ -69,7 +73,7 @@ class Config:
     modules: tuple[int, ...] = (3, 6, 12, 24)
     """the N to simulate and tune"""
     shapes: tuple[int, int] | None = None
-    """the two N drawn side by side (default: the smallest and the largest of modules)"""
+    """the two N drawn side by side (None: the smallest and the largest of modules)"""
     convergence_max: int = 48
     """the largest N of the convergence study (N = 3, 6, 12, ... up to this)"""
     t1: float = 3.0
@@ -79,9 +83,7 @@ class Config:
     tuning: TuningConfig = TuningConfig(steps=15, gradient="reverse")
     output: OutputConfig = OutputConfig()
     quick: bool = False
-    """the same protocol, smaller: N = 3, 6 (convergence to 24), 1 s, 2 tuning steps with
-    the finite-difference gradient (one vmapped forward solve to compile, where the exact
-    gradients' compilation alone is minutes at N = 6 on 2 cores)"""
+    """the same protocol, smaller: N = 3, 6, 1 s, 2 finite-difference tuning steps"""
 
 
 def resolve(cfg: Config) -> Config:
@@ -328,7 +330,7 @@ def results_markdown(cfg: Config, out: dict) -> str:
     return "\n".join(lines)
 
 
-def figures(cfg: Config, out: dict, path):
+def figures(cfg: Config, out: dict, save):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -360,8 +362,7 @@ def figures(cfg: Config, out: dict, path):
         ax.set_aspect("equal")
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path("shapes.png"), dpi=110)
-    plt.close(fig)
+    save(fig, "shapes.png")
 
     # tip distance to its target against time
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True, constrained_layout=True)
@@ -378,46 +379,54 @@ def figures(cfg: Config, out: dict, path):
         ax.set_xlabel("time [s]")
         ax.legend()
     axes[0].set_ylabel("|tip - target tip| [m]")
-    fig.savefig(path("tip_error.png"), dpi=110)
-    plt.close(fig)
+    save(fig, "tip_error.png")
 
-    # tuned gains against N
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
-    for ax, gain in zip(axes, ("lam", "K"), strict=True):
-        for part, color in (("length", "tab:blue"), ("angle", "tab:orange")):
+    # tuned gains against N (one unit per panel: K on the lengths and on the angles apart)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4), constrained_layout=True)
+    panels = (
+        (axes[0], "lam", ("length", "angle"), "λ [1/s]"),
+        (axes[1], "K", ("length",), "K on the lengths [N]"),
+        (axes[2], "K", ("angle",), "K on the angles [N m]"),
+    )
+    colors = {"length": "tab:blue", "angle": "tab:orange"}
+    for ax, gain, parts, title in panels:
+        for part in parts:
             g = [per_n[n]["gains"]["gdsmc"][f"{gain}_{part}"] for n in ns]
             mean = np.array([x["mean"] for x in g])
             lo, hi = np.array([x["min"] for x in g]), np.array([x["max"] for x in g])
-            ax.errorbar(ns, mean, [mean - lo, hi - mean], fmt="-o", color=color, capsize=3,
-                        label=f"on the {part}s (mean, min-max)")  # fmt: skip
+            ax.errorbar(ns, mean, [mean - lo, hi - mean], fmt="-o", color=colors[part],
+                        capsize=3, label=f"on the {part}s (mean, min-max)")  # fmt: skip
             start = per_n[ns[0]]["gains"]["smc"][f"{gain}_{part}"]["mean"]
-            ax.axhline(start, color=color, ls=":", lw=1)
+            ax.axhline(start, color=colors[part], ls=":", lw=1)
         ax.set_xscale("log", base=2)
         ax.set_xticks(ns, [str(n) for n in ns])
         ax.minorticks_off()
         ax.set_yscale("log")
+        common.log_ticks(ax)
         ax.set_xlabel("modules N")
-        ax.set_title("λ [1/s]" if gain == "lam" else "K [N, N m]")
+        ax.set_title(title)
         ax.legend(fontsize=8)
     fig.suptitle("GD-tuned gains against N (dotted: the trial-and-error start)")
-    fig.savefig(path("gains.png"), dpi=110)
-    plt.close(fig)
+    save(fig, "gains.png")
 
-    # convergence of the model
-    fig, ax = plt.subplots(figsize=(6, 4.5), constrained_layout=True)
+    # convergence of the model (one unit per panel)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharex=True, constrained_layout=True)
     mids = np.array(conv["modules"][1:])
-    ax.loglog(mids, conv["tip_differences"], "-o", label="loaded tip position [m]")
-    ax.loglog(mids, conv["frequency_differences"], "-s", label="3 lowest frequencies [Hz]")
-    ref_line = conv["tip_differences"][0] * (mids[0] / mids)
-    ax.loglog(mids, ref_line, "k:", lw=1, label="order 1 (∝ 1/N)")
-    ax.set_xticks(mids, [str(n) for n in mids])
-    ax.minorticks_off()
-    ax.set_xlabel("N (difference from N/2)")
-    ax.set_ylabel("successive difference")
-    ax.set_title("Convergence of the discretised body")
-    ax.legend()
-    fig.savefig(path("convergence.png"), dpi=110)
-    plt.close(fig)
+    for ax, key, label, marker in (
+        (axes[0], "tip_differences", "loaded tip position [m]", "-o"),
+        (axes[1], "frequency_differences", "3 lowest natural frequencies [Hz]", "-s"),
+    ):
+        diffs = np.asarray(conv[key])
+        ax.loglog(mids, diffs, marker, label="from N/2 to N modules")
+        ax.loglog(mids, diffs[0] * (mids[0] / mids), "k:", lw=1, label="order 1 (∝ 1/N)")
+        ax.set_xticks(mids, [str(n) for n in mids])
+        ax.minorticks_off()
+        ax.set_xlabel("N (difference from N/2)")
+        ax.set_ylabel(f"change of the {label}")
+        common.log_ticks(ax)
+        ax.legend()
+    fig.suptitle("Convergence of the discretised body")
+    save(fig, "convergence.png")
 
 
 def metrics_json(out: dict) -> dict:
@@ -445,10 +454,10 @@ def metrics_json(out: dict) -> dict:
 def write(cfg: Config, out: dict, run_dir):
     """The four figures, metrics.json and results.md."""
     t = time.perf_counter()
-    figures(cfg, out, run_dir.path)
+    figures(cfg, out, run_dir.figure)
     out["timings"]["figures"] = time.perf_counter() - t
     run_dir.write_json("metrics.json", metrics_json(out))
-    run_dir.path("results.md").write_text(results_markdown(cfg, out))
+    run_dir.write_results(results_markdown(cfg, out), cfg.quick)
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -300,7 +300,7 @@ def write(cfg: Config, out: dict, run_dir):
     import figures
 
     t = time.perf_counter()
-    figures.paper_figures(out, run_dir.path)
+    figures.paper_figures(out, run_dir.figure)
     out["timings"]["figures"] = time.perf_counter() - t
     tune = out["tune"]
     out["metrics"] = {
@@ -315,7 +315,7 @@ def write(cfg: Config, out: dict, run_dir):
         },
     }
     run_dir.write_json("metrics.json", out["metrics"])
-    run_dir.path("results.md").write_text(results_markdown(out))
+    run_dir.write_results(results_markdown(out), cfg.quick)
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -72,11 +72,9 @@ class Config:
     solver: SolverConfig = SolverConfig()
     output: OutputConfig = OutputConfig()
     devices: int = 0
-    """CPU host devices to shard over (0: leave XLA's default, 1 device; on a CPU one
-    device with the default workers is faster, see benchmarks/README.md)"""
+    """CPU host devices to shard over (0: XLA's default, one device)"""
     workers: int = 0
-    """programs side by side from host threads, for the sweeps' chunks and the tuning
-    gradients' tangents (0: gdsmc's default, the cores per device; gdsmc.parallel)"""
+    """programs side by side on host threads (0: the cores per device)"""
     quick: bool = False
     """the same protocol, smaller: 24 samples, 1.5 s, 5 tuning steps"""
 
@@ -195,8 +193,8 @@ def write(cfg: Config, out: dict, run_dir):
     with open(run_dir.path("metrics.npz"), "wb") as f:
         np.savez(f, **out["arrays"])
     run_dir.write_json("summary.json", out["summary"])
-    run_dir.path("results.md").write_text(table(cfg, out["summary"]))
-    box_plots(cfg, out["arrays"], run_dir.path)
+    run_dir.write_results(table(cfg, out["summary"]), cfg.quick)
+    box_plots(cfg, out["arrays"], run_dir.figure)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -221,7 +219,7 @@ def table(cfg, summary) -> str:
     return "\n".join(lines)
 
 
-def box_plots(cfg, arrays, path):
+def box_plots(cfg, arrays, save):
     # Log scales: a controller's outliers can sit orders of magnitude above the others'
     # boxes (overshoot includes 0, hence symlog, linear below 1%).
     sw = cfg.sweep
@@ -236,7 +234,7 @@ def box_plots(cfg, arrays, path):
     ):
         title = f"{label}: {sw.n} perturbed arms (±{100 * sw.uncertainty:g}%)"
         common.sweep_boxes(
-            path(fname), arrays, LABELS, sw.levels, metric, ylabel=label, title=title,
+            save, fname, arrays, LABELS, sw.levels, metric, ylabel=label, title=title,
             scale=scale, rotation=15,
         )  # fmt: skip
 

@@ -34,22 +34,20 @@ LABELS = {"smc": "trial-and-error SMC", "gdsmc": "GD-SMC"}
 STRAINS = ("κ", "σx - 1", "σy")
 
 
+# By default bending only (SoRoMoX's `strain_selector`: the piecewise-constant-curvature
+# model, inextensible and shear-rigid, as is usual for slender soft arms). The stretch and
+# shear strains are far stiffer than bending relative to their inertia (K/M ≈ 2e5/s² and
+# ~7e5/s² against 3e3/s² for bending): with them, ±20% stiffness makes the nominal-model
+# SMC's error feedback lose to the elastic model error on the samples whose links are
+# softer (measured: 5 of 8 diverged with stretch kept at rate 50/s), unless the gains are raised
+# until the loop needs a ~10x finer RK4 step or the adaptive Rodas5P.
+#
+# Values for a cast silicone elastomer (Dragon Skin 30-like): density 1070 kg/m³, Young's
+# modulus 0.6 MPa, Poisson's ratio 0.45 (SoRoMoX needs < 0.5 for its shear modulus);
+# the material damping 500 Pa s gives the first bending mode a damping ratio of ~0.07.
 @dataclasses.dataclass(frozen=True)
 class RobotConfig:
-    """The rod: identical silicone-like segments (SoRoMoX `LinkSpec.circular`).
-
-    By default bending only (SoRoMoX's `strain_selector`: the piecewise-constant-curvature
-    model, inextensible and shear-rigid, as is usual for slender soft arms). The stretch and
-    shear strains are far stiffer than bending relative to their inertia (K/M ≈ 2e5/s² and
-    ~7e5/s² against 3e3/s² for bending): with them, ±20% stiffness makes the nominal-model
-    SMC's error feedback lose to the elastic model error on the samples whose links are
-    softer (measured: 5 of 8 diverged with stretch kept at rate 50/s), unless the gains are raised
-    until the loop needs a ~10x finer RK4 step or the adaptive Rodas5P.
-
-    Values for a cast silicone elastomer (Dragon Skin 30-like): density 1070 kg/m³, Young's
-    modulus 0.6 MPa, Poisson's ratio 0.45 (SoRoMoX needs < 0.5 for its shear modulus);
-    the material damping 500 Pa s gives the first bending mode a damping ratio of ~0.07.
-    """
+    """The rod: identical silicone-like segments (SoRoMoX `LinkSpec.circular`)."""
 
     segments: int = 2
     """constant-strain segments"""
@@ -69,9 +67,9 @@ class RobotConfig:
     gauss_points: int = 5
     """SoRoMoX's quadrature points per segment"""
     stretch: bool = False
-    """keep the axial stretch σx (default off: an inextensible rod)"""
+    """keep the axial stretch σx (off: an inextensible rod)"""
     shear: bool = False
-    """keep the transverse shear σy (default off: a shear-rigid rod)"""
+    """keep the transverse shear σy (off: a shear-rigid rod)"""
 
     def selector(self) -> tuple[bool, ...]:
         return (True, self.stretch, self.shear) * self.segments
@@ -90,20 +88,18 @@ class ReferenceConfig:
     """horizon [s]"""
 
 
+# Picked by hand: the coordinates' inertias differ widely (the base segment's bending
+# carries the whole rod: 3.8e-6 against 1.7e-7 for the tip's, in SoRoMoX's units;
+# stretch and shear ~1e-4), so one K for all would be too soft on some and unstable on
+# others. Instead K_i = rate · φ · M_ii(0), the coordinate's own inertia at the straight
+# rod: inside the boundary layer Ṡ ≈ -rate M⁻¹ diag(M) S, whose rates are of the order
+# of `rate` (0.53 and 7.8 × rate on the default rod: the couplings of M). rate = 200/s
+# keeps λ · 0.53 · rate ≈ 1000/s² above what ±20% stiffness takes away (0.2 × K/M ≈
+# 560/s² for bending); λ = 10/s gives a 0.1 s error time constant on the surface, and
+# φ = 30, about the initial |S| = λ |Δκ|, keeps the law off saturation.
 @dataclasses.dataclass(frozen=True)
 class ControllerConfig:
-    """The trial-and-error SMC, the starting point of gradient descent.
-
-    Picked by hand: the coordinates' inertias differ widely (the base segment's bending
-    carries the whole rod: 3.8e-6 against 1.7e-7 for the tip's, in SoRoMoX's units;
-    stretch and shear ~1e-4), so one K for all would be too soft on some and unstable on
-    others. Instead K_i = rate · φ · M_ii(0), the coordinate's own inertia at the straight
-    rod: inside the boundary layer Ṡ ≈ -rate M⁻¹ diag(M) S, whose rates are of the order
-    of `rate` (0.53 and 7.8 × rate on the default rod: the couplings of M). rate = 200/s
-    keeps λ · 0.53 · rate ≈ 1000/s² above what ±20% stiffness takes away (0.2 × K/M ≈
-    560/s² for bending); λ = 10/s gives a 0.1 s error time constant on the surface, and
-    φ = 30, about the initial |S| = λ |Δκ|, keeps the law off saturation.
-    """
+    """The trial-and-error SMC, the starting point of gradient descent."""
 
     lam: float = 10.0
     """sliding surface slope λ [1/s]"""
@@ -113,16 +109,14 @@ class ControllerConfig:
     """boundary layer width φ"""
 
 
+# Default: fixed-step RK4 at 2 kHz with the control held over each step (a digital
+# controller). With the mass-scaled gains above the bending-only loop is not stiff (its
+# fastest mode, rate × 7.8 ≈ 1600/s, is inside RK4's stability at 0.5 ms), and the
+# adaptive `Rodas5P` would spend most of the first call compiling the Jacobian of
+# SoRoMoX's dynamics (benchmarks/README.md). With stretch or shear on, use Rodas5P.
 @dataclasses.dataclass(frozen=True)
 class SolverConfig:
-    """The ODE solver of every run.
-
-    Default: fixed-step RK4 at 2 kHz with the control held over each step (a digital
-    controller). With the mass-scaled gains above the bending-only loop is not stiff (its
-    fastest mode, rate × 7.8 ≈ 1600/s, is inside RK4's stability at 0.5 ms), and the
-    adaptive `Rodas5P` would spend most of the first call compiling the Jacobian of
-    SoRoMoX's dynamics (benchmarks/README.md). With stretch or shear on, use Rodas5P.
-    """
+    """The ODE solver of every run."""
 
     name: str = "rk4"
     """rk4 (gdsmc.FixedStep), Rodas5P or Tsit5 (adaptive, at rtol/atol)"""
@@ -150,8 +144,7 @@ class Config:
     controller: ControllerConfig = ControllerConfig()
     tuning: TuningConfig = TuningConfig(steps=20)
     sweep: SweepConfig = SweepConfig(n=200, levels=(0.0, 0.4), chunk=32)
-    """the Monte-Carlo sweep: each link's density, stiffness and damping perturbed by
-    ±uncertainty (`SoRoMoX.perturbed`)"""
+    """the sweep: density, stiffness and damping of each link ±uncertainty"""
     solver: SolverConfig = SolverConfig()
     output: OutputConfig = OutputConfig()
     noise_sample_time: float = 0.005
@@ -319,8 +312,8 @@ def write(cfg: Config, out: dict, run_dir):
     run_dir.write_json("summary.json", out["sweeps"])
     with open(run_dir.path("sweep.npz"), "wb") as f:
         np.savez(f, **out["arrays"])
-    run_dir.path("results.md").write_text(results_markdown(cfg, out))
-    figures(cfg, out["plant"], out["ref"], out["runs"], out["arrays"], run_dir.path)
+    run_dir.write_results(results_markdown(cfg, out), cfg.quick)
+    figures(cfg, out["plant"], out["ref"], out["runs"], out["arrays"], run_dir.figure)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -380,7 +373,7 @@ def table(cfg, metrics, gains, sweeps, tuned) -> str:
     return "\n".join(lines)
 
 
-def figures(cfg, plant, ref, runs, arrays, path):
+def figures(cfg, plant, ref, runs, arrays, save):
     """backbone.png, strains.png, tip.png, box_rms_error.png."""
     import matplotlib
 
@@ -417,8 +410,7 @@ def figures(cfg, plant, ref, runs, arrays, path):
     axes[0].set_ylabel("y [mm]")
     axes[1].legend(fontsize=8, loc="lower left")
     fig.suptitle("Backbone (SoRoMoX forward kinematics) during the bending step")
-    fig.savefig(path("backbone.png"), dpi=110)
-    plt.close(fig)
+    save(fig, "backbone.png")
 
     # strain tracking: one row per strain type, one column per segment
     names = cfg.robot.strains()
@@ -449,8 +441,7 @@ def figures(cfg, plant, ref, runs, arrays, path):
         axes[k][0].set_ylabel(names[k] + (" [1/m]" if k == 0 else ""))
     axes[0][0].legend(fontsize=8)
     fig.suptitle("Strain tracking")
-    fig.savefig(path("strains.png"), dpi=110)
-    plt.close(fig)
+    save(fig, "strains.png")
 
     # the tip: its path in the plane, and its distance to the target tip over time
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 4.2), constrained_layout=True)
@@ -473,14 +464,13 @@ def figures(cfg, plant, ref, runs, arrays, path):
     ax2.set_ylabel("distance to the target tip [mm]")
     ax2.set_title("tip position error")
     ax2.grid(alpha=0.3, which="both")
-    fig.savefig(path("tip.png"), dpi=110)
-    plt.close(fig)
+    save(fig, "tip.png")
 
     # box plots over the sweep
     sw = cfg.sweep
     title = f"{sw.n} robots, density, stiffness and damping ±{100 * sw.uncertainty:g}%"
     common.sweep_boxes(
-        path("box_rms_error.png"), arrays, LABELS, sw.levels, "rms_error",
+        save, "box_rms_error.png", arrays, LABELS, sw.levels, "rms_error",
         ylabel="RMS strain tracking error", title=title, scale={"value": "log"},
     )  # fmt: skip
 

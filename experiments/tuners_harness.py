@@ -102,21 +102,17 @@ class Settings:
     """The tuners' own settings (the libraries' recommended ones where they have them)."""
 
     sigma0: float = 0.5
-    """CMA-ES's initial step size and the spread of PSO's first swarm around the start, in
-    log-gain units (0.5: the issue's pycma run)"""
+    """CMA-ES's initial step and PSO's first spread, in log-gain units"""
     box: float = 4.0
     """optuna's search box: start ± box on each unbounded coordinate (e⁴ ≈ 55x a gain)"""
     spsa_c: float = 0.1
     """SPSA's perturbation c, log-gain units"""
     spsa_step: float = 0.5
-    """SPSA's first step on the largest coordinate (sets its gain a, Spall's rule), and
-    the most any step moves a coordinate"""
+    """SPSA's first (and largest) step on a coordinate, log-gain units"""
     population: int | None = None
-    """CMA-ES's and PSO's population (default: each one's recommended size for the
-    dimension, see `cma_es` and `pso`)"""
+    """CMA-ES's and PSO's population (None: each one's recommended size)"""
     steps: int = 100_000
-    """iteration cap of every tuner (iterations, generations, trials): the budget stops
-    them first"""
+    """iteration cap of every tuner (the budget stops them first)"""
 
 
 # --- problems ---------------------------------------------------------------------------------

@@ -104,15 +104,23 @@ __all__ = [*_SUBMODULES, *_EXPORTS]
 
 
 def __getattr__(name):
-    """Import a public name's module on first use and keep the name."""
+    """Import a public name's module on first use and keep the name. Any submodule is an
+    attribute too (`gdsmc.objective`, `gdsmc.descent`), as when the package imported them
+    all eagerly; `__all__` lists the documented ones."""
     if name in _EXPORTS:
         value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
-    elif name in _SUBMODULES:
+    elif name in _SUBMODULES or _is_submodule(name):
         value = importlib.import_module(f".{name}", __name__)
     else:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     globals()[name] = value
     return value
+
+
+def _is_submodule(name):
+    import importlib.util
+
+    return not name.startswith("_") and importlib.util.find_spec(f"{__name__}.{name}") is not None
 
 
 def __dir__():

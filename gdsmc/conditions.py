@@ -37,6 +37,7 @@ class Conditions(eqx.Module):
     """What varies between Monte-Carlo samples, and how.
 
     **Arguments:**
+
     - `uncertainty`: relative half-width in [0, 1): sample i's plant is
       `plant.perturbed(key_i, uncertainty)` (a plant must define `perturbed(key, rel)`, as
       `ContinuumArm` does: m, I, k, c each scaled by U[1 - rel, 1 + rel]), unless `sampler`

@@ -124,6 +124,7 @@ class SlidingModeController(AbstractController):
       `ConstantRate(K, phi, switching)` (r = -K sw(S/φ)).
 
     **Arguments (the paper's form):**
+
     - `lam`: λ > 0, the surface slope (1/s); scalar or one per coordinate.
     - `K`: K ≥ 0, the switching gain (N or N m); scalar or one per coordinate.
     - `phi`: φ > 0, the boundary-layer width of the switching function; scalar or per

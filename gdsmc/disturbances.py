@@ -22,6 +22,7 @@ class BandLimitedWhiteNoise(eqx.Module):
     and floor(t / Ts) gives each the sample of its own side.
 
     **Arguments:**
+
     - `power`: the block's "noise power" (PSD height), scalar or (n,).
     - `sample_time`: Ts, seconds.
     - `key`: a JAX PRNG key; the same key gives the same noise.

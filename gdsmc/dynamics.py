@@ -110,6 +110,7 @@ class ContinuumArm(eqx.Module):
     module i. N is the params' (`ArmParams.n_modules`).
 
     **Arguments:**
+
     - `params`: an `ArmParams` (default `ArmParams()`, three modules).
     - `rotation`: the rotational kinetic energy. `"as_printed"` (default) is eq 4 exactly
       as the paper prints it, ½ Σ_i I_i Σ_{j≤i} θ̇_j²; `"absolute"` uses the rods'

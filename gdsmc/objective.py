@@ -480,6 +480,7 @@ class Objective:
     differentiable function of the controller's tunable parameters.
 
     **Arguments:**
+
     - `plant`, `controller`, `reference`, `t1`, `model`, `disturbance`: the closed loop,
       as for `simulate` (extra keywords go to `simulate`).
     - `cost`: a scalar function of (trajectory, reference); default `TrackingCost()`.

@@ -8,15 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
-# The paper gives no numbers; these are gdsmc's own choice, sized like one Octarm section:
-# ~1 kg in all, 0.6 m long, springs that sag it ~1 cm under gravity, dampers at ~0.1 of
-# critical on the length coordinates.
-_DEFAULT_M = (0.5, 0.4, 0.3)  # kg
-_DEFAULT_L = 0.1  # m, rod length (actuator spacing)
-_DEFAULT_K = ((800.0, 800.0), (600.0, 600.0), (400.0, 400.0))  # N/m
-_DEFAULT_C = ((6.0, 6.0), (5.0, 5.0), (4.0, 4.0))  # N s/m
-_DEFAULT_S0 = (0.2, 0.2, 0.2)  # m, unloaded module lengths
-_DEFAULT_G = 9.81  # m/s^2
+# The defaults (in ArmParams' signature) are gdsmc's own choice, the paper gives no numbers:
+# sized like one Octarm section, ~1 kg in all, 0.6 m long, springs that sag it ~1 cm under
+# gravity, dampers at ~0.1 of critical on the length coordinates. Units: m kg, l m, k N/m,
+# c N s/m, s0 m (unloaded module lengths), g m/s².
 
 # Shapes per field, with N the number of modules (read from `m`); l and g are scalars.
 _SHAPES = {"m": ("N",), "I": ("N",), "k": ("N", 2), "c": ("N", 2), "l": (), "s0": ("N",), "g": ()}
@@ -84,13 +79,13 @@ class ArmParams(eqx.Module):
 
     def __init__(
         self,
-        m=_DEFAULT_M,
+        m=(0.5, 0.4, 0.3),
         I=None,
-        k=_DEFAULT_K,
-        c=_DEFAULT_C,
-        l=_DEFAULT_L,
-        s0=_DEFAULT_S0,
-        g=_DEFAULT_G,
+        k=((800.0, 800.0), (600.0, 600.0), (400.0, 400.0)),
+        c=((6.0, 6.0), (5.0, 5.0), (4.0, 4.0)),
+        l=0.1,
+        s0=(0.2, 0.2, 0.2),
+        g=9.81,
     ):
         self.m = as_float_array(m)
         self.l = as_float_array(l)
@@ -137,8 +132,8 @@ class ArmParams(eqx.Module):
         length=0.6,
         stiffness=200.0,
         damping=5.0 / 3.0,
-        l=_DEFAULT_L,
-        g=_DEFAULT_G,
+        l=0.1,
+        g=9.81,
     ) -> ArmParams:
         """One continuum of fixed total mass, rest length, stiffness and damping, cut into
         `n_modules` equal modules, so that arms with different N describe the same body:
@@ -153,6 +148,7 @@ class ArmParams(eqx.Module):
         masses and lengths are shared out, and each rod's inertia is a thin rod's.
 
         **Arguments:**
+
         - `n_modules`: N ≥ 1.
         - `mass`: M, the total mass [kg]. Default 1.2 (the default arm's).
         - `length`: L0, the total rest length [m]. Default 0.6 (the default arm's).
@@ -188,6 +184,7 @@ class ArmParams(eqx.Module):
         independent factor uniform in [1 - rel, 1 + rel]; l, s0 and g unchanged.
 
         **Arguments:**
+
         - `key`: a JAX PRNG key; the same key gives the same arm.
         - `rel`: relative half-width, in [0, 1).
         """

@@ -224,6 +224,7 @@ class AdaptiveRKC(diffrax.AbstractAdaptiveSolver):
     with a `ValueError` before compiling, at a state you give it.
 
     **Arguments:**
+
     - `max_stages`: the most stages a step may take (an integer ≥ 2, static).
     - `safety`: the factor on h ρ the stability bound must cover (> 0; RKC's 1.2).
     - `damping`: ε of the recursion (> 0), as for `RKC`; the default 3 (not the standard

@@ -44,6 +44,7 @@ class RosenbrockTableau(eqx.Module):
     """The coefficients of a stiffly accurate Rosenbrock method in transformed form.
 
     **Arguments:**
+
     - `gamma`: the diagonal γ.
     - `a`: (s, s) strictly lower: stage i is evaluated at y0 + Σ_j a_ij k_j.
     - `C`: (s, s) strictly lower: the couplings C_ij / h k_j added to stage i's right side.
@@ -169,6 +170,7 @@ class RosenbrockInterpolation(AbstractLocalInterpolation):
     where K_r = Σ_j H_rj k_j (3rd order for Rodas4, 4th for Rodas5P).
 
     **Arguments:**
+
     - `t0`, `t1`: the step's ends; `y0`, `y1`: the solution there.
     - `K`: the PyTree of y's structure with a leading axis of length p, the K_r.
     """

@@ -43,6 +43,7 @@ def save(path: str | os.PathLike, module: eqx.Module, *, overwrite: bool = False
     JSON, atomically (a temporary file in the same folder, then moved into place).
 
     **Arguments:**
+
     - `path`: the file to write.
     - `module`: an instance of a gdsmc `equinox.Module` class whose fields are gdsmc
       modules, arrays of booleans, integers or floats, Python numbers, strings, None, or

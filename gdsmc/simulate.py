@@ -828,6 +828,7 @@ def simulate(
     """Integrate the closed loop from `q0` (at rest, or at velocity `qd0`) over [0, t1].
 
     **Arguments:**
+
     - `plant`: the true system (a `Plant`: `ContinuumArm` or your own).
     - `controller`: an `AbstractController` (e.g. `SlidingModeController`).
     - `reference`: an `AbstractReference`, called as `reference(t)`.

@@ -196,6 +196,7 @@ def sweep(
     perturbed arm and noise realisation.
 
     **Arguments:**
+
     - `plant`, `controller`, `reference`, `t1`: the closed loop (extra keywords go to
       `simulate`).
     - `n`: number of samples; `key`: the sweep's PRNG key.
@@ -288,7 +289,9 @@ def sweep(
         keep = min(chunk, n - start)
         return {k: np.asarray(v)[:keep] for k, v in values.items()}, np.asarray(ok)[:keep]
 
+    report(0, "compiling the closed loop (first call)...")
     compiled = _compiled_chunk(sampler, indices(0), mesh)
+    report(0, "")
     parts, oks = [], []
     for values, ok in thread_map(run, range(0, n, chunk), workers):
         parts.append(values)
@@ -300,15 +303,20 @@ def sweep(
 
 
 def _progress(progress, n):
+    """`report(done, note=None)`: a user's callable gets `(done, n)` after each chunk; a
+    tqdm bar also shows `note` (what the wait before the first chunk is)."""
     if callable(progress):
-        return lambda done: progress(done, n)
+        return lambda done, note=None: None if note is not None else progress(done, n)
     if not progress:
-        return lambda done: None
+        return lambda done, note=None: None
     from tqdm.auto import tqdm
 
     bar = tqdm(total=n, desc="sweep", unit="sample")
 
-    def report(done):
+    def report(done, note=None):
+        if note is not None:
+            bar.set_postfix_str(note, refresh=True)
+            return
         bar.update(done - bar.n)
         if done >= n:
             bar.close()

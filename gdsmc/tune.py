@@ -135,6 +135,7 @@ def tune(
     """Tune the controller's parameters by gradient descent on `Objective`'s J.
 
     **Arguments:**
+
     - `plant`, `controller`, `reference`, `t1`, `model`, `disturbance`, `cost`,
       `tunable`, `gradient`, `batch`, `fd_step`, `workers` and extra keywords (for
       `simulate`): the objective, as for `gdsmc.Objective` (a tunable path may name a
@@ -197,11 +198,11 @@ def tune(
 
     problem = None if checkpoint is None else _problem(obj, conditions, key, resample)
     state = _load(checkpoint, obj, rule, problem) if (resume and checkpoint is not None) else None
+    bar = _progress(steps, 0 if state is None else state.iteration, progress)
     state = _start(obj, rule, key_at(0)) if state is None else state
     t_start, t_offset = time.perf_counter(), state.history["time"][-1]
     message = f"completed {steps} iterations"
-    bar = _progress(range(state.iteration, steps), progress)
-    for it in bar:
+    for it in range(state.iteration, steps):
         # A step rule that compares costs needs the trial on the iteration's own batch: with
         # resampled conditions the trials are costs alone (forward solves) on batch k, or
         # with their derivatives for a rule that asks for them, and the accepted step's
@@ -219,12 +220,15 @@ def tune(
                 warnings.warn("tune: " + message, stacklevel=2)
             break
         _record(obj, state, step, t_offset + time.perf_counter() - t_start)
-        if progress:
+        if bar is not None:
+            bar.update(1)
             bar.set_postfix(cost=f"{state.c:.4g}")
         if callback is not None:
             callback(state.iteration, state.c, obj.controller(state.theta))
         if checkpoint is not None and (state.iteration % checkpoint_every == 0 or it + 1 == steps):
             _save(checkpoint, obj, rule, state, problem)
+    if bar is not None:
+        bar.close()
     return TuneResult(
         controller=obj.controller(state.theta),
         best=obj.controller(state.best_theta),
@@ -391,12 +395,20 @@ def _record(obj, state, step, elapsed):
         h[path].append(v)
 
 
-def _progress(iterable, enabled):
+def _progress(steps, done, enabled):
+    """The progress bar (None when disabled). Until the first iteration ends it says what
+    the wait is: on a first call, compiling the closed loop and its derivatives, which
+    takes longer than many iterations."""
     if not enabled:
-        return iterable
+        return None
     from tqdm.auto import tqdm
 
-    return tqdm(iterable, desc="tune", unit="it")
+    bar = tqdm(total=steps, initial=done, desc="tune", unit="it")
+    bar.set_postfix_str(_COMPILING, refresh=True)
+    return bar
+
+
+_COMPILING = "compiling the closed loop and its derivatives (first call)..."
 
 
 # simulate's keyword defaults: a keyword passed at its default is the same problem as one

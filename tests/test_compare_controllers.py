@@ -16,24 +16,32 @@ import compare_controllers as cc  # noqa: E402
 @pytest.mark.parametrize(
     "argv, field",
     [
-        (["--steps", "-1"], "steps"),
-        (["--noise-level", "-0.1"], "noise_level"),
-        (["--uncertainty", "1.0"], "uncertainty"),
-        (["--sweep", "0"], "sweep"),
+        (["--tuning.steps", "-1"], "tuning.steps"),
+        (["--noise.level", "-0.1"], "noise.level"),
+        (["--sweep.uncertainty", "1.0"], "sweep.uncertainty"),
+        (["--sweep.n", "0"], "sweep.n"),
         (["--save-dt", "0"], "save_dt"),
         (["--reference.t1", "-1"], "reference.t1"),
-        (["--jobs", "-1"], "jobs"),
+        (["--workers", "-1"], "workers"),
+        (["--families", "paper SMC", "bang-bang"], "families"),
+        (["--output.dpi", "72"], "output.dpi"),
     ],
 )
 def test_bad_config_is_refused_naming_the_field(argv, field):
     cfg = cc.common.load_config(cc.Config, argv)
     with pytest.raises(ValueError, match=rf"invalid config: {field} = "):
         cc.resolve(cfg)
+        cfg.output.check()  # what common.experiment runs next
 
 
 def test_quick_shrinks_the_protocol():
     cfg = cc.resolve(cc.common.load_config(cc.Config, ["--quick"]))
-    assert cfg.reference.t1 == 2.0 and cfg.steps == 4 and cfg.sweep == 6
+    assert cfg.reference.t1 == 2.0 and cfg.tuning.steps == 4 and cfg.sweep.n == 6
+
+
+def test_families_choose_which_to_run():
+    cfg = cc.resolve(cc.common.load_config(cc.Config, ["--families", "PID-SMC", "paper SMC"]))
+    assert cfg.families == ("PID-SMC", "paper SMC")
 
 
 def test_every_family_is_tunable_at_its_hand_picked_gains():

@@ -63,6 +63,9 @@ LAZY_CHILD = """
 import sys
 import gdsmc
 assert not any(m == "jax" or m.startswith("jax.") for m in sys.modules), "import gdsmc loaded jax"
+# every submodule is an attribute on first use, as when the package imported them eagerly
+assert "gdsmc.descent" not in sys.modules
+assert gdsmc.descent is sys.modules["gdsmc.descent"] and gdsmc.objective.check_tunable
 import gdsmc.simulate, gdsmc.sweep, gdsmc.tune  # modules named as the functions they export
 from gdsmc.simulate import Trajectory
 for name in ("simulate", "sweep", "tune"):

@@ -13,7 +13,8 @@ FIGURES = ("fig3_gd_trajectories.png", "fig4_gd_errors.png", "fig5_tracking.png"
            "fig6_tracking_disturbed.png", "fig7_forces.png", "fig8_forces_disturbed.png",
            "convergence.png")  # fmt: skip
 TINY = ["--quick", "--reference.t1", "0.6", "--tuning.steps", "3", "--snapshots", "2",
-        "--noise.sample-time", "0.01", "--output.no-cache"]  # fmt: skip
+        "--noise.sample-time", "0.01", "--output.no-cache",
+        "--output.format", "png", "pdf"]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -29,6 +30,11 @@ def test_every_artifact_is_written(run):
         assert path.is_file() and path.stat().st_size > 0, name
     for name in FIGURES:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert (out / name).with_suffix(".pdf").read_bytes()[:5] == b"%PDF-"  # every format
+    # results.md names the command that made it, --quick included
+    made = (out / "results.md").read_text().splitlines()[2]
+    command = "python experiments/reproduce_paper.py " + " ".join(TINY)
+    assert made.startswith(f"Made by `{command} --out {out}` (`--quick`)"), made
     # atomic: nothing but the run directory is left in its parent
     assert [p.name for p in out.parent.iterdir()] == ["tiny"]
 

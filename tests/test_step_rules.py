@@ -17,6 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from jax.flatten_util import ravel_pytree
 
@@ -420,6 +421,49 @@ def test_default_rule_is_levenberg_marquardt_with_residuals_else_lbfgs():
     assert step_rule(None) == gdsmc.LevenbergMarquardt()
     assert step_rule(None, COST) == gdsmc.LevenbergMarquardt()
     assert step_rule(None, SquaredError()) == gdsmc.LBFGS()
+
+
+# --- rejected steps ---------------------------------------------------------------------
+
+
+class NaNAboveLam(eqx.Module):
+    """TrackingCost, but NaN when the largest λ exceeds `limit`: a stand-in for a cost that
+    blows up when a step goes too far. λ is read off the trajectory: the run starts at rest
+    on the step, so S(0) = λ e(0) exactly."""
+
+    limit: float
+
+    def __call__(self, traj, reference):
+        lam = traj.S[0] / traj.e[0]
+        c = gdsmc.TrackingCost()(traj, reference)
+        return jnp.where(jnp.max(lam) > self.limit, jnp.nan, c)
+
+
+def test_nan_steps_are_rejected_then_tuning_stops():
+    """Sign-SGD moves every log-gain by exactly ±0.4 × step scale. From λ = 1 on both
+    coordinates (the gradient raises λ), with NaN above λ = e^0.3 and max_retries = 1:
+    iteration 1: scale 1 (λ = e^0.4) NaN, rejected; scale 1/2 (λ = e^0.2) accepted;
+    iteration 2: scale 1 (e^0.6) and 1/2 (e^0.4) both NaN: tuning stops with a warning and
+    returns the best controller so far."""
+    start = gdsmc.SlidingModeController(lam=jnp.ones(2), K=CTRL.K, phi=0.3)
+    with pytest.warns(UserWarning, match=r"stopped at iteration 1: 2 tries"):
+        r = gdsmc.tune(
+            PLANT, start, REF, T1, cost=NaNAboveLam(limit=float(np.exp(0.3))),
+            optimizer=optax.sign_sgd(0.4), steps=5, max_retries=1, progress=False, **KW,
+        )  # fmt: skip
+    assert r.message.startswith("stopped at iteration 1")
+    assert "best controller" in r.message
+    h = r.history
+    np.testing.assert_array_equal(h["step_scale"], [1.0, 0.5])
+    assert np.all(np.isfinite(h["cost"])) and h["cost"][1] < h["cost"][0]
+    # The accepted half step: every log λ moved by ±0.2, the largest up.
+    np.testing.assert_allclose(np.abs(np.log(h["lam"][1])), np.full(2, 0.2), rtol=1e-12)
+    np.testing.assert_allclose(np.log(h["lam"][1]).max(), 0.2, rtol=1e-12)
+    for ctrl in (r.controller, r.best):
+        assert np.all(np.isfinite(ctrl.lam)) and np.all(np.isfinite(ctrl.K))
+        assert np.all(ctrl.lam < np.exp(0.3))
+    np.testing.assert_array_equal(r.best.lam, h["lam"][1])
+    assert r.best_cost == h["cost"][1]
 
 
 @pytest.mark.parametrize(

@@ -238,6 +238,17 @@ def test_checkpoints_resume_exactly(tuned):
     np.testing.assert_array_equal(done.controller.K, r.controller.K)
 
 
+def test_progress_bar_says_it_is_compiling_until_the_first_iteration(tuned, capsys):
+    """The bar shows what the first wait is (compiling), then each iteration's cost. (The
+    program is `tuned`'s, compiled already: the note is there whether or not it compiles.)"""
+    kw = {**TUNE_KW, "progress": True}
+    gdsmc.tune(ARM, POOR, REF, T1, optimizer=optax.sgd(LR), steps=2, **kw)
+    err = capsys.readouterr().err
+    note = err.find("compiling the closed loop")
+    assert note >= 0, err
+    assert err.find("cost=", note) > note and "2/2" in err, err
+
+
 @pytest.mark.parametrize(
     "change, field",
     [
@@ -422,53 +433,8 @@ def _leaf_file(folder, module):
     return path
 
 
-# --- rejected steps ---------------------------------------------------------------------
-
-
-class NaNAboveLam(eqx.Module):
-    """TrackingCost, but NaN when the largest λ exceeds `limit`: a stand-in for a cost that
-    blows up when a step goes too far. λ is read off the trajectory: the run starts at rest
-    on the step, so S(0) = λ e(0) exactly."""
-
-    limit: float
-
-    def __call__(self, traj, reference):
-        lam = traj.S[0] / traj.e[0]
-        c = gdsmc.TrackingCost()(traj, reference)
-        return jnp.where(jnp.max(lam) > self.limit, jnp.nan, c)
-
-
-def test_nan_steps_are_rejected_then_tuning_stops():
-    """Sign-SGD moves every log-gain by exactly ±0.4 × step scale. From λ = 1 (the gradient
-    raises most λ), with NaN above λ = e^0.3 and max_retries = 1:
-    iteration 1: scale 1 (λ = e^0.4) NaN, rejected; scale 1/2 (λ = e^0.2) accepted;
-    iteration 2: scale 1 (e^0.6) and 1/2 (e^0.4) both NaN: tuning stops with a warning and
-    returns the best controller so far."""
-    with pytest.warns(UserWarning, match=r"stopped at iteration 1: 2 tries"):
-        r = gdsmc.tune(
-            ARM,
-            POOR,
-            REF,
-            T1,
-            cost=NaNAboveLam(limit=float(np.exp(0.3))),
-            optimizer=optax.sign_sgd(0.4),
-            steps=5,
-            max_retries=1,
-            **TUNE_KW,
-        )
-    assert r.message.startswith("stopped at iteration 1")
-    assert "best controller" in r.message
-    h = r.history
-    np.testing.assert_array_equal(h["step_scale"], [1.0, 0.5])
-    assert np.all(np.isfinite(h["cost"])) and h["cost"][1] < h["cost"][0]
-    # The accepted half step: every log λ moved by ±0.2, the largest up.
-    np.testing.assert_allclose(np.abs(np.log(h["lam"][1])), np.full(6, 0.2), rtol=1e-12)
-    np.testing.assert_allclose(np.log(h["lam"][1]).max(), 0.2, rtol=1e-12)
-    for ctrl in (r.controller, r.best):
-        assert np.all(np.isfinite(ctrl.lam)) and np.all(np.isfinite(ctrl.K))
-        assert np.all(ctrl.lam < np.exp(0.3))
-    np.testing.assert_array_equal(r.best.lam, h["lam"][1])
-    assert r.best_cost == h["cost"][1]
+# Rejected (NaN) steps are tested on a user's plant in tests/test_step_rules.py (tune's
+# own logic, the same for every plant; the arm's programs compile several times longer).
 
 
 # Robust (batched) tuning, its batches against the sweep's samples and the fixed-sample
