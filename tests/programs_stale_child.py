@@ -1,19 +1,19 @@
 """Child process for tests/test_programs.py: the cases where a key that missed something
 would run a stale program. Each run is a fresh process that reads DIR's programs from disk.
 
-    python tests/programs_stale_child.py MODE DIR [PROBLEMS_JSON]
+    python tests/programs_stale_child.py {keep,check,eqx-raise} DIR [PROBLEMS_JSON]
 
 keep: a one-module arm's `Objective.value` with a user sampler `Heavier(f=1)` and a noisy
   `simulate`, cache on (the programs a later process could wrongly reuse); then, equinox
   imported with EQX_ON_ERROR=nan, a failing `eqx.error_if` through `programs.call` with
   the cache on in DIR/eqx (a NaN program is kept there alone).
 check: in a fresh process, `Heavier(f=3)`'s value, then, with `jax_threefry_partitionable`
-  flipped, the noisy `simulate`: each with the cache off, then on.
+  flipped, the noisy `simulate`: each with the cache off, then on; then each problem of
+  PROBLEMS_JSON (a list of dicts: `problem`'s arguments and `partitionable`, the
+  `jax_threefry_partitionable` it runs under), its `Objective.value` with the cache off,
+  then on, in order, in DIR with the programs kept so far.
 eqx-raise: equinox imported with EQX_ON_ERROR=raise, then os.environ set to nan; the
   error check with the cache off, then on in DIR (each either raises or returns a value).
-problems: each problem of PROBLEMS_JSON (a list of dicts: `problem`'s arguments and
-  `partitionable`, the `jax_threefry_partitionable` it runs under), its `Objective.value`
-  with the cache off, then on, in order.
 
 Prints one JSON line.
 """
@@ -133,9 +133,8 @@ elif mode == "check":
     result = {"value": off_then_on(lambda: value(3.0))}
     jax.config.update("jax_threefry_partitionable", not jax.config.jax_threefry_partitionable)
     result["q"] = off_then_on(noisy_q)
-elif mode == "eqx-raise":
-    result = {"check": off_then_on(error_check)}
+    result["values"] = run_problems(json.loads(sys.argv[3]))
 else:
-    result = {"values": run_problems(json.loads(sys.argv[3]))}
+    result = {"check": off_then_on(error_check)}
 result["files"] = kept_files(directory)
 print(json.dumps(result))

@@ -2,9 +2,10 @@
 public tuning pieces (`gdsmc.Objective`, checkpoints) apart from `tune`.
 
 A user's own plant: two carts on nonlinear springs, fully actuated, with a `perturbed`
-method; the same plant drawn by a user `sampler`. Both sweep; robust tuning with input
-noise (gdsmc's one test of tune's batches against the sweep's samples) on the perturbed
-plants. Short horizon (1 s, 51 saved points) and one controller structure, so the module
+method; the same plant drawn by a user `sampler`. Both sweep (the perturbed plants under
+the robust tuning's input noise: its sweeps' program); robust tuning with input noise
+(gdsmc's one test of tune's batches against the sweep's samples) on the perturbed plants.
+Short horizon (1 s, 51 saved points) and one controller structure, so the module
 compiles a few small programs only.
 """
 
@@ -325,11 +326,12 @@ def test_sweep_with_an_explicit_measurement_shares_it(measured_sweep):
 
 def test_calibration_is_the_time_rms_of_u_whatever_the_save_grid():
     """noise std = 0.4 × sqrt((1/t1) ∫ u² dt) over [0, t1], however unevenly the caller
-    saves: with 40 points in [0, 0.05) and 12 in [0.05, 0.6], a mean over the saved
-    samples weighted the first 50 ms 37 times as much as the rest (+37% and +66% here).
+    saves: with 40 points in [0, 0.05) and 12 in [0.05, 1], a mean over the saved
+    samples weighted the first 50 ms 63 times as much as the rest (+19% and +51% here).
     The truth: the carts' loop written out by hand, ∫ u² dt as an extra state, integrated
-    by scipy (DOP853, rtol 1e-12)."""
-    t1 = 0.6
+    by scipy (DOP853, rtol 1e-12). (The module's t1: the robust tests' calibration
+    program.)"""
+    t1 = T1
     ts = np.concatenate([np.linspace(0.0, 0.05, 40, endpoint=False), np.linspace(0.05, t1, 12)])
     m, k, c, k3 = (np.asarray(x) for x in (CARTS.m, CARTS.k, CARTS.c, CARTS.k3))
     lam, K, phi, qf = 4.0, np.array([2.0, 2.0]), 0.05, np.asarray(REF.qf)
@@ -352,32 +354,44 @@ def test_calibration_is_the_time_rms_of_u_whatever_the_save_grid():
 # --- sweeps and robust tuning on the user's plant -------------------------------------------
 
 
+ROBUST = dict(batch=3, steps=2, key=jax.random.key(11), progress=False, workers=1, **KW)
+ROBUST_CONDITIONS = gdsmc.Conditions(uncertainty=0.3, noise_level=0.4)
+
+
+def at_gains(lam, K):
+    """CTRL at gains (lam, K), arrays as tune's iterates hold them (one program for all)."""
+    return eqx.tree_at(lambda c: (c.lam, c.K), CTRL, (jnp.asarray(lam), jnp.asarray(K)))
+
+
 @pytest.fixture(scope="module", params=["perturbed", "sampler"])
 def plant_sweep(request):
+    """The user's plant swept: perturbed, under the robust tests' input noise at CTRL's
+    gains as tune's iterates hold them (the robust tests' sweeps' program), or drawn by
+    `sampler` under CTRL."""
+    ctrl = CTRL
     if request.param == "perturbed":
-        cond = gdsmc.Conditions(uncertainty=0.3)
+        cond = ROBUST_CONDITIONS.calibrated(CARTS, CTRL, REF, T1, **KW)
+        ctrl = at_gains(np.full(2, 4.0), np.asarray(CTRL.K))
     else:
         cond = gdsmc.Conditions(sampler=sampler)
     key = jax.random.key(11)
-    res = gdsmc.sweep(CARTS, CTRL, REF, T1, n=4, key=key, conditions=cond, workers=1, **KW)
-    return request.param, cond, key, res
+    n = ROBUST["batch"]
+    res = gdsmc.sweep(CARTS, ctrl, REF, T1, n=n, key=key, conditions=cond, workers=1, **KW)
+    return request.param, ctrl, cond, key, res
 
 
 def test_user_plant_sweeps(plant_sweep):
     """Every sample solves; samples differ; sample 2 is the closed loop on the drawn
-    plant with the nominal model, run by hand."""
-    name, cond, key, res = plant_sweep
+    plant (under its drawn input noise, if any) with the nominal model, run by hand."""
+    name, ctrl, cond, key, res = plant_sweep
     assert np.all(res.ok), name
     rms = res.metrics["rms_error"]
     assert np.all(np.isfinite(rms)) and np.ptp(rms) > 1e-6 * np.max(rms)
-    plant = cond.draw(CARTS, key, 2)[0]
-    traj = gdsmc.simulate(plant, CTRL, REF, T1, model=CARTS, **KW)
+    plant, model, noise, _ = cond.draw(CARTS, key, 2)
+    assert model is CARTS and (noise is None) == (name == "sampler")
+    traj = gdsmc.simulate(plant, ctrl, REF, T1, model=CARTS, disturbance=noise, **KW)
     by_hand = gdsmc.TrackingCost()(traj, REF)
     np.testing.assert_allclose(res.metrics["cost"][2], float(by_hand), rtol=1e-9)
-
-
-ROBUST = dict(batch=3, steps=2, key=jax.random.key(11), progress=False, workers=1, **KW)
-ROBUST_CONDITIONS = gdsmc.Conditions(uncertainty=0.3, noise_level=0.4)
 
 
 @pytest.fixture(scope="module")
@@ -405,11 +419,7 @@ def test_user_plant_robust_tunes(resampled):
         assert not np.array_equal(g[-1], g[0]), name  # it moved
     calibrated = ROBUST_CONDITIONS.calibrated(CARTS, CTRL, REF, T1, **KW)
     for k in (0, 1):
-        ctrl = eqx.tree_at(
-            lambda c: (c.lam, c.K),
-            CTRL,
-            (jnp.asarray(r.history["lam"][k]), jnp.asarray(r.history["K"][k])),
-        )
+        ctrl = at_gains(r.history["lam"][k], r.history["K"][k])
         res = gdsmc.sweep(
             CARTS, ctrl, REF, T1, n=ROBUST["batch"], key=jax.random.fold_in(ROBUST["key"], k),
             conditions=calibrated, workers=1, **KW,
@@ -441,27 +451,28 @@ def test_robust_tuning_fixed_sample_is_deterministic(resampled):
 
 def test_objective_in_an_optax_loop_matches_finite_differences():
     """The README's ten-line loop: `Objective.value_and_grad` inside optax.adam lowers the
-    cost; the gradient agrees with central differences of `Objective.value`; and
-    `controller(params)` puts the gains where the params say (log space)."""
+    cost; the gradient agrees with central differences of the cost; and
+    `controller(params)` puts the gains where the params say (log space). (Every cost is
+    value_and_grad's: one program, which the checkpoint test's tune runs too.)"""
     obj = gdsmc.Objective(CARTS, CTRL, REF, T1, gradient="reverse", **KW)
     params = obj.params
     np.testing.assert_allclose(np.exp(params["K"]), [2.0, 2.0])
     c0, g = obj.value_and_grad(params)
     d = {"lam": np.array([0.3, -0.2]), "K": np.array([0.5, 0.1])}
     h = 1e-4
-    plus = obj.value({p: params[p] + h * d[p] for p in params})
-    minus = obj.value({p: params[p] - h * d[p] for p in params})
+    plus = obj.value_and_grad({p: params[p] + h * d[p] for p in params})[0]
+    minus = obj.value_and_grad({p: params[p] - h * d[p] for p in params})[0]
     directional = sum(float(np.vdot(g[p], d[p])) for p in params)
     assert abs(directional - (plus - minus) / (2 * h)) < 1e-5 * abs(directional)
 
     opt = optax.adam(0.1)
     state = opt.init(params)
-    with jax.numpy_dtype_promotion("standard"):  # optax's adam mixes int32 and float
-        for k in range(8):
-            c, g = obj.value_and_grad(params, jax.random.key(k))
+    for k in range(8):  # the promotion rule is part of a program's key: only optax's steps
+        c, g = obj.value_and_grad(params, jax.random.key(k))
+        with jax.numpy_dtype_promotion("standard"):  # optax's adam mixes int32 and float
             updates, state = opt.update(g, state, params)
             params = optax.apply_updates(params, updates)
-    assert obj.value(params) < 0.8 * c0
+    assert obj.value_and_grad(params)[0] < 0.8 * c0
     np.testing.assert_allclose(obj.controller(params).K, np.exp(params["K"]), rtol=1e-15)
 
 
@@ -486,8 +497,10 @@ def test_bounded_parameters_are_tuned_through_a_logit():
 
 
 def test_corrupt_and_foreign_checkpoints_are_refused(tmp_path):
+    """(optax's sgd as the rule: its steps run the optax loop's gradient program.)"""
     path = tmp_path / "run.ckpt"
-    run = dict(steps=1, progress=False, workers=1, checkpoint=path, **KW)
+    run = dict(steps=1, progress=False, workers=1, checkpoint=path, optimizer=optax.sgd(0.01))
+    run.update(KW)
     gdsmc.tune(CARTS, CTRL, REF, T1, gradient="reverse", **run)
     header = gdsmc.checkpoint.read_header(path)
     assert header["iteration"] == 1 and header["tunable"] == ["lam", "K"]

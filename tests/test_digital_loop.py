@@ -368,53 +368,23 @@ def test_a_diverging_digital_loop_fails_and_stops_there():
         gdsmc.simulate(PLANT, ctrl, REF, T1, **kw)
 
 
-THETA = jnp.array([4.0, 6.0, 2.0, 1.5, 0.5, 0.03])  # λ (2), K (2), φ, the filter's τ
-
-
-def smc_cost(theta, adjoint=None):
-    """A tracking cost of the sampled SMC (tanh switching) behind a dirty derivative."""
-    ctrl = gdsmc.SlidingModeController(theta[:2], theta[2:4], theta[4])
-    traj = gdsmc.simulate(
-        PLANT, ctrl, REF, T1, sample_time=T, estimator=DirtyDerivative(theta[5]),
-        adjoint=adjoint, **TIGHT,
-    )  # fmt: skip
-    return jnp.sum(traj.e**2) + 1e-3 * jnp.sum(traj.F**2)
-
-
-@pytest.fixture(scope="module")
-def central_differences():
-    cost = jax.jit(smc_cost)
-    out = []
-    for i in range(THETA.shape[0]):
-        h = 1e-5 * float(THETA[i])
-        e = jnp.zeros_like(THETA).at[i].set(h)
-        out.append(float(cost(THETA + e) - cost(THETA - e)) / (2 * h))
-    return np.array(out)
-
-
-def test_reverse_mode_gradient_equals_central_differences(central_differences):
-    grad = jax.grad(smc_cost)(THETA)
-    assert np.all(np.abs(central_differences) > 1e-4)
-    np.testing.assert_allclose(grad, central_differences, rtol=1e-5)
-
-
-def test_forward_mode_gradient_equals_central_differences(central_differences):
-    grad = jax.jacfwd(lambda th: smc_cost(th, diffrax.ForwardMode()))(THETA)
-    np.testing.assert_allclose(grad, central_differences, rtol=1e-5)
-
-
 # --- tuning the loop's stages by dotted path ---------------------------------------------
 
 SMC = gdsmc.SlidingModeController(jnp.array([4.0, 6.0]), jnp.array([2.0, 1.5]), 0.5)
-# the estimator each case tunes beside the SMC's gains, and its tunable paths
+# the estimator each case tunes beside the SMC's gains, its tunable paths (with the
+# boundary layer φ beside τ: its derivative through tanh(S/φ) in the sampled loop), and the
+# exact modes checked. Reverse mode in both; forward mode where the estimator's state joins
+# the solve: JAX's reverse mode transposes the same linearization, so forward mode adds
+# `Objective`'s tangents and diffrax's ForwardMode through the loop, the same whatever the
+# estimator (the discrete updates of z ride the scan in both cases).
 STAGE_CASES = {
-    "dirty": (DirtyDerivative(0.03), ("lam", "K", "estimator.tau")),
-    "levant": (LevantDifferentiator(20.0), ("lam", "K", "estimator.L")),
+    "dirty": (DirtyDerivative(0.03), ("lam", "K", "phi", "estimator.tau"), ("forward", "reverse")),
+    "levant": (LevantDifferentiator(20.0), ("lam", "K", "estimator.L"), ("reverse",)),
 }
 
 
 def stage_objective(case, gradient):
-    estimator, tunable = STAGE_CASES[case]
+    estimator, tunable, _ = STAGE_CASES[case]
     return gdsmc.Objective(
         PLANT, SMC, REF, T1, tunable=tunable, gradient=gradient, workers=1, sample_time=T,
         estimator=estimator, **TIGHT,
@@ -423,11 +393,14 @@ def stage_objective(case, gradient):
 
 @pytest.fixture(scope="module", params=list(STAGE_CASES))
 def stage_gradients(request):
-    """(central differences of J in the unbounded parameters, at x ± h e_i; the
-    forward-mode gradient; the reverse-mode gradient), flat in `params` order. J at the
-    points is the cost the reverse-mode objective evaluates (its program's primal, the
-    same J as `value`'s: one compiled program fewer)."""
-    forward, reverse = (stage_objective(request.param, g) for g in ("forward", "reverse"))
+    """The case's name; the central differences of J in the unbounded parameters, at x ±
+    h e_i; the gradient of each of its exact modes (by name), flat in `params` order (K,
+    the estimator's parameter, λ, then φ if tuned). J at the points is the cost the
+    reverse-mode objective evaluates (its program's primal, the same J as `value`'s: one
+    compiled program fewer)."""
+    modes = STAGE_CASES[request.param][2]
+    objectives = {mode: stage_objective(request.param, mode) for mode in modes}
+    reverse = objectives["reverse"]
     flat, unravel = ravel_pytree(reverse.params)
     flat, h = np.asarray(flat), 1e-5
 
@@ -437,23 +410,26 @@ def stage_gradients(request):
         return c
 
     fd = np.array([(cost(flat + h * e) - cost(flat - h * e)) / (2 * h) for e in np.eye(flat.size)])
-    grads = []
-    for obj in (forward, reverse):
+    grads = {}
+    for mode, obj in objectives.items():
         _, g, ok = obj.evaluate(obj.params)
         assert ok
-        grads.append(np.asarray(ravel_pytree(g)[0]))
-    return fd, *grads
+        grads[mode] = np.asarray(ravel_pytree(g)[0])
+    return request.param, fd, grads
 
 
-def test_stage_parameters_have_exact_gradients_in_forward_and_reverse_mode(stage_gradients):
-    """The SMC's λ, K and the estimator's τ (`DirtyDerivative`) or L
-    (`LevantDifferentiator`), tuned by dotted path in the sampled loop: both exact modes
-    equal central differences of J to 1e-5 relative, per component."""
-    fd, forward, reverse = stage_gradients
-    assert fd.shape == (6,) and np.all(np.abs(fd) > 1e-6 * np.max(np.abs(fd)))
+def test_stage_parameters_have_exact_gradients(stage_gradients):
+    """The SMC's λ, K (and φ beside `DirtyDerivative`), per coordinate, and the estimator's τ
+    (`DirtyDerivative`) or L (`LevantDifferentiator`), tuned by dotted path in the sampled
+    loop: each exact mode of the case (reverse for both, forward too for τ) equals central
+    differences of J to 1e-5 relative, per component."""
+    case, fd, grads = stage_gradients
+    size = 2 * len(STAGE_CASES[case][1])  # each path one value per coordinate
+    assert fd.shape == (size,) and np.all(np.abs(fd) > 1e-6 * np.max(np.abs(fd)))
     assert np.abs(fd[2:4]).min() > 0  # the estimator's parameter moves J
-    np.testing.assert_allclose(forward, fd, rtol=1e-5)
-    np.testing.assert_allclose(reverse, fd, rtol=1e-5)
+    assert set(grads) == set(STAGE_CASES[case][2])
+    for mode, g in grads.items():
+        np.testing.assert_allclose(g, fd, rtol=1e-5, err_msg=mode)
 
 
 def test_tune_moves_a_stage_parameter_and_resumes_its_checkpoint(tmp_path):
@@ -461,7 +437,7 @@ def test_tune_moves_a_stage_parameter_and_resumes_its_checkpoint(tmp_path):
     `TuneResult.stages["estimator"]` is the estimator at the history's last row; a
     checkpoint of two steps resumes to the third, and a run tuning another set of
     parameters refuses it."""
-    estimator, tunable = STAGE_CASES["dirty"]
+    estimator, tunable, _ = STAGE_CASES["dirty"]
     kw = dict(
         tunable=tunable, optimizer=gdsmc.ArmijoDescent(), gradient="forward", workers=1,
         progress=False, sample_time=T, estimator=estimator, checkpoint=tmp_path / "ck",

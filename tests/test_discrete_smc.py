@@ -102,12 +102,14 @@ LOOPS = {"hand": hand_loop, "simulate": sampled_loop}
 
 @pytest.fixture(scope="module", params=list(LOOPS))
 def implicit_runs(request):
-    """Per sample time: the ImplicitRate and ConstantRate("sign") runs of one loop."""
+    """Per sample time: the ImplicitRate run of one loop, and the ConstantRate("sign") run
+    it is compared with. The sign run is a yardstick, the same sampled loop in both, so
+    it comes from the hand-written loop (two compiled closed loops fewer)."""
     run = LOOPS[request.param]
     runs = {}
     for T in SAMPLE_TIMES:
         implicit = run(ImplicitRate(jnp.asarray(K)), T)
-        sign = run(ConstantRate(jnp.asarray(K), switching="sign"), T)
+        sign = hand_loop(ConstantRate(jnp.asarray(K), switching="sign"), T)
         runs[T] = implicit, sign
     return request.param, runs
 

@@ -6,7 +6,8 @@ over the modules, positions accumulated one segment at a time), with no code sha
 gdsmc's vectorised terms: D, the bias and G come from it by autodiff of T, P and R, the
 equations of motion are checked again by finite differences, F_coeff against the lever
 arms of each module's force about every joint, and the energy balance along integrated
-trajectories. One compilation per N and quantity (module-scoped), so the cost is paid once.
+trajectories. One compilation per N and quantity (module-scoped; the reference model's
+rotation is data, so both rotation models share its programs), so the cost is paid once.
 """
 
 import math
@@ -52,10 +53,19 @@ def random_state(n, rng):
 
 
 class Reference(eqx.Module):
-    """T, P, R of PAPER.md §1 for N modules, written from the kinematics term by term."""
+    """T, P, R of PAPER.md §1 for N modules, written from the kinematics term by term.
+    `absolute` (a boolean array, so both rotation models share one compiled program): the
+    rotational energy ½ I_i (θ̇_1 + ... + θ̇_i)² if true, ½ I_i (θ̇_1² + ... + θ̇_i²) (as
+    printed) if false."""
 
     p: ArmParams
-    rotation: str = eqx.field(static=True)
+    absolute: jax.Array
+
+    def __init__(self, p, rotation):
+        if rotation not in ROTATIONS:
+            raise ValueError(f"Reference.rotation must be one of {ROTATIONS}, got {rotation!r}")
+        self.p = p
+        self.absolute = jnp.asarray(rotation == "absolute")
 
     @property
     def n(self):
@@ -77,7 +87,7 @@ class Reference(eqx.Module):
         for i in range(self.n):
             T = T + 0.5 * self.p.m[i] * (v[i, 0] ** 2 + v[i, 1] ** 2)
             w = qd[self.n : self.n + i + 1]
-            spin = jnp.sum(w**2) if self.rotation == "as_printed" else jnp.sum(w) ** 2
+            spin = jnp.where(self.absolute, jnp.sum(w) ** 2, jnp.sum(w**2))
             T = T + 0.5 * self.p.I[i] * spin
         return T
 
@@ -206,32 +216,45 @@ def test_input_matrix_inverse_and_determinant(case):
         _close(got["det"], (-1) ** (n * (n + 1) // 2) * l**n, rtol=1e-9)
 
 
+@eqx.filter_jit
+def reference_energies(ref, qs, qds, q):
+    """T(q_k, q̇_k), P(q_k) and R(q̇_k) of the reference model at a batch of points, and its
+    F_coeff(q)."""
+    return jax.vmap(ref.T)(qs, qds), jax.vmap(ref.P)(qs), jax.vmap(ref.R)(qds), ref.F_coeff(q)
+
+
+_acceleration = eqx.filter_jit(lambda arm, q, qd, F: arm.acceleration(q, qd, F))
+
+
 @pytest.mark.parametrize("n", MODULES)
 def test_euler_lagrange_by_finite_differences(n):
     """d/dt ∂T/∂q̇ - ∂T/∂q + ∂R/∂q̇ + ∂P/∂q = F_coeff F, every term central differences of
-    the reference T, P, R (∂T/∂q̇ by differences too), q̈ from the package."""
+    the reference T, P, R (∂T/∂q̇ by differences too), q̈ from the package; the points of
+    all the differences evaluated in one batch."""
     p = random_params(n, seed=10 + n)
     ref = Reference(p, "absolute")
     arm = ContinuumArm(p, "absolute")
     rng = np.random.default_rng(n)
     q, qd = random_state(n, rng)
     F = rng.uniform(-5, 5, 2 * n)
-    qdd = np.asarray(arm.acceleration(jnp.asarray(q), jnp.asarray(qd), jnp.asarray(F)))
-    T = lambda q, qd: float(ref.T(jnp.asarray(q), jnp.asarray(qd)))  # noqa: E731
-    eye, h = np.eye(2 * n), 1e-5
+    qdd = np.asarray(_acceleration(arm, *(jnp.asarray(x) for x in (q, qd, F))))
+    h, dt, m = 1e-5, 1e-5, 2 * n
+    pm = np.concatenate([h * np.eye(m), -h * np.eye(m)])  # rows +h e_i, then -h e_i
+    at = lambda x: np.broadcast_to(x, pm.shape)  # noqa: E731
+    # four blocks of 2m points (q, q̇): ∂T/∂q̇ at q ± q̇ dt, q̇ ± q̈ dt (along the motion),
+    # then ∂T/∂q and ∂P/∂q at (q, q̇), then ∂R/∂q̇ at q̇
+    qs = [at(q + dt * qd), at(q - dt * qd), q + pm, at(q)]
+    qds = [qd + dt * qdd + pm, qd - dt * qdd + pm, at(qd), qd + pm]
+    batch = (jnp.asarray(np.concatenate(x)) for x in (qs, qds))
+    T, P, R, B = (np.asarray(x) for x in reference_energies(ref, *batch, jnp.asarray(q)))
+    T, P, R = (x.reshape(4, 2, m) for x in (T, P, R))  # [block, +h or -h, i]
 
-    def dT_dqd(q, qd):
-        return np.array([(T(q, qd + h * e) - T(q, qd - h * e)) / (2 * h) for e in eye])
+    def central(values):
+        return (values[0] - values[1]) / (2 * h)
 
-    dt = 1e-5  # along the motion: q ± q̇ dt, q̇ ± q̈ dt
-    ddt = (dT_dqd(q + dt * qd, qd + dt * qdd) - dT_dqd(q - dt * qd, qd - dt * qdd)) / (2 * dt)
-    dT_dq = np.array([(T(q + h * e, qd) - T(q - h * e, qd)) / (2 * h) for e in eye])
-    R = lambda qd: float(ref.R(jnp.asarray(qd)))  # noqa: E731
-    P = lambda q: float(ref.P(jnp.asarray(q)))  # noqa: E731
-    dR = np.array([(R(qd + h * e) - R(qd - h * e)) / (2 * h) for e in eye])
-    dP = np.array([(P(q + h * e) - P(q - h * e)) / (2 * h) for e in eye])
-    lhs = ddt - dT_dq + dR + dP
-    rhs = np.asarray(ref.F_coeff(jnp.asarray(q))) @ F
+    ddt = (central(T[0]) - central(T[1])) / (2 * dt)
+    lhs = ddt - central(T[2]) + central(R[3]) + central(P[2])
+    rhs = B @ F
     _close(lhs, rhs, rtol=1e-5, atol=1e-5 * (1 + np.abs(rhs).max()))
 
 
@@ -344,16 +367,14 @@ MOMENT, PULL = 0.3, 2.0  # N m and N at the tip: a bend of ~0.3 rad under gravit
 
 
 @eqx.filter_jit
-def loaded_tip(arm, F):
-    q = arm.equilibrium(F, iters=30)
-    return q, arm.positions(q)[-1], arm.potential_gradient(q) - arm.input_matrix(q) @ F
-
-
-@eqx.filter_jit
-def linearised(arm):
-    """(D, ∂G/∂q) at the hanging equilibrium."""
-    q = arm.equilibrium()
-    return arm.mass_matrix(q), jax.jacfwd(arm.potential_gradient)(q)
+def loaded_and_hanging(arm, F):
+    """The equilibria under the tip load F and hanging (F = 0), in one batch: the loaded
+    one's q, tip position and residual, and (D, ∂G/∂q) at the hanging one."""
+    loads = jnp.stack([F, jnp.zeros_like(F)])
+    q, hanging = jax.vmap(lambda F: arm.equilibrium(F, iters=30))(loads)
+    residual = arm.potential_gradient(q) - arm.input_matrix(q) @ F
+    D, K = arm.mass_matrix(hanging), jax.jacfwd(arm.potential_gradient)(hanging)
+    return q, arm.positions(q)[-1], residual, D, K
 
 
 def tip_load(n, l):
@@ -370,11 +391,11 @@ def convergence():
     tips, freqs = {}, {}
     for n in CONVERGENCE:
         arm = ContinuumArm(ArmParams.uniform(n))
-        q, tip, residual = loaded_tip(arm, tip_load(n, 0.1))
+        q, tip, residual, D, K = loaded_and_hanging(arm, tip_load(n, 0.1))
         assert np.abs(np.asarray(residual)).max() < 1e-9, n  # a real equilibrium
         assert bool(arm.admissible(q, jnp.zeros_like(q))), n
         tips[n] = np.asarray(tip)
-        D, K = (np.asarray(x) for x in linearised(arm))
+        D, K = np.asarray(D), np.asarray(K)
         w2 = np.sort(np.linalg.eigvals(np.linalg.solve(D, K)).real)
         assert w2[0] > 0, n  # hanging at rest is stable
         freqs[n] = np.sqrt(w2[:3]) / (2 * np.pi)

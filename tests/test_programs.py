@@ -192,6 +192,31 @@ def test_the_key_holds_every_jax_setting_and_equinox_s_own_settings(monkeypatch)
     assert programs.program_key("f", args) != key
 
 
+PROBLEMS = st.fixed_dictionaries(
+    {
+        "switching": st.sampled_from(["tanh", "sat"]),
+        "points": st.sampled_from([2, 3]),
+        "noise": st.booleans(),
+        "f": st.one_of(st.none(), st.sampled_from([0.5, 2.0, 3.0])),
+        "partitionable": st.booleans(),
+        "lam": st.floats(2.0, 8.0),
+    }
+)
+
+
+def _twin(spec):
+    """The same problem changed only where a key that missed a value would not see it:
+    the user sampler's f, else (noisy) the PRNG flag, else λ (an array: one program)."""
+    twin = dict(spec)
+    if spec["f"] is not None:
+        twin["f"] = spec["f"] + 1.0
+    elif spec["noise"]:
+        twin["partitionable"] = not spec["partitionable"]
+    else:
+        twin["lam"] = spec["lam"] + 1.0
+    return twin
+
+
 @pytest.fixture(scope="module")
 def stale_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("stale")
@@ -206,8 +231,24 @@ def kept(stale_dir):
 
 
 @pytest.fixture(scope="module")
-def stale(stale_dir, kept):
-    return kept, _child("check", stale_dir, script=STALE)
+def drawn():
+    """Drawn problems (a static switch, the save points, noise, a user sampler's field, a
+    JAX flag), each followed by its twin."""
+    out = []
+
+    @settings(max_examples=4, deadline=None, database=None, phases=[Phase.generate])
+    @given(PROBLEMS)
+    def draw(spec):
+        out.extend([spec, _twin(spec)])
+
+    draw()
+    return out
+
+
+@pytest.fixture(scope="module")
+def stale(stale_dir, kept, drawn):
+    """The second process: the stale cases, then the drawn problems."""
+    return kept, _child("check", stale_dir, json.dumps(drawn), script=STALE)
 
 
 def test_a_user_sampler_gets_its_own_value_not_a_kept_program_of_another(stale):
@@ -235,43 +276,10 @@ def test_equinox_settings_are_what_equinox_read_at_import(kept, stale_dir):
     assert cached == plain
 
 
-PROBLEMS = st.fixed_dictionaries(
-    {
-        "switching": st.sampled_from(["tanh", "sat"]),
-        "points": st.sampled_from([2, 3]),
-        "noise": st.booleans(),
-        "f": st.one_of(st.none(), st.sampled_from([0.5, 2.0, 3.0])),
-        "partitionable": st.booleans(),
-        "lam": st.floats(2.0, 8.0),
-    }
-)
-
-
-def _twin(spec):
-    """The same problem changed only where a key that missed a value would not see it:
-    the user sampler's f, else (noisy) the PRNG flag, else λ (an array: one program)."""
-    twin = dict(spec)
-    if spec["f"] is not None:
-        twin["f"] = spec["f"] + 1.0
-    elif spec["noise"]:
-        twin["partitionable"] = not spec["partitionable"]
-    else:
-        twin["lam"] = spec["lam"] + 1.0
-    return twin
-
-
-def test_random_problems_give_their_uncached_values_with_the_cache_on(tmp_path):
-    """Drawn problems (a static switch, the save points, noise, a user sampler's field, a
-    JAX flag), each with a twin, run in order in one fresh process sharing one cache:
-    every cached cost equals the same process's uncached one."""
-    drawn = []
-
-    @settings(max_examples=4, deadline=None, database=None, phases=[Phase.generate])
-    @given(PROBLEMS)
-    def draw(spec):
-        drawn.extend([spec, _twin(spec)])
-
-    draw()
-    values = _child("problems", tmp_path, json.dumps(drawn), script=STALE)["values"]
+def test_random_problems_give_their_uncached_values_with_the_cache_on(stale, drawn):
+    """The drawn problems, each with its twin, run in order in one process (the stale
+    cases' second, its cache holding the first's programs): every cached cost equals the
+    same process's uncached one."""
+    values = stale[1]["values"]
     wrong = [(spec, v) for spec, v in zip(drawn, values, strict=True) if v[0] != v[1]]
     assert wrong == []

@@ -497,27 +497,82 @@ def test_fixed_step_must_divide_the_noise_sample_time(noise):
         gdsmc.simulate(ARM, smc(), REF, T1_NOISE, disturbance=noise, solver=gdsmc.FixedStep(3e-3))
 
 
-def test_fixed_step_groups_steps_between_saves_inside_noise_samples(noise, monkeypatch):
-    """One diffrax step takes a group of FixedStep's steps when the save times and t1 are
-    group ends and each group lies inside one noise sample (5 ms saves, 10 ms samples,
-    0.5 ms steps: 10 a group; at most `MAX_SUBSTEPS`); saves off the step grid, or at
-    every step, leave one step each. Grouped, the run is the every-step run on the same
-    steps: the same states at the saved times (to rounding) and the same step count, with
-    the control held (RK4) and evaluated per stage (RKC)."""
-    from gdsmc.simulate import MAX_SUBSTEPS, _substeps
+DT_GROUP = 5e-4  # FixedStep's step with the noise: 10 steps a 5 ms save, 20 a noise sample
+EVERY = np.linspace(0.0, T1_NOISE, int(round(T1_NOISE / DT_GROUP)) + 1)  # a save every step
+ON_SAVES = np.searchsorted(EVERY, TS_NOISE - DT_GROUP / 2)  # TS_NOISE's places in EVERY
+H_GROUP = 1e-5  # the finite-difference step in the factor on K
 
+
+def _on_saves(traj):
+    """A run saved at every step (EVERY) on TS_NOISE's samples; a run saved there as is."""
+    every = lambda a: jnp.ndim(a) and a.shape[0] == EVERY.size  # noqa: E731
+    return jax.tree.map(lambda a: a[ON_SAVES] if every(a) else a, traj)
+
+
+def _spy_fixed_solver(monkeypatch):
+    """Record the group size of each FixedStep solver `simulate`'s solve builds (at trace)."""
     sim = sys.modules["gdsmc.simulate"]  # the module (the package's `simulate` is the function)
-
-    built = []  # the group size of each FixedStep solver `simulate`'s solve builds
+    built, fixed_solver = [], sim._fixed_solver
 
     def spy(fixed, substeps=1):
         built.append(substeps)
         return fixed_solver(fixed, substeps)
 
-    fixed_solver = sim._fixed_solver
     monkeypatch.setattr(sim, "_fixed_solver", spy)
+    return built
 
-    dt, signals = 5e-4, (noise, None)
+
+def _grouped_cost(ts, adjoint, noise):
+    """J(scale): FixedStep(DT_GROUP) with the noise, K × scale, saves `ts`: the run (on
+    TS_NOISE's samples) and its tracking cost."""
+
+    def J(scale):
+        traj = gdsmc.simulate(
+            ARM, smc(K=K * scale), REF, T1_NOISE, ts=ts, disturbance=noise,
+            solver=gdsmc.FixedStep(DT_GROUP), adjoint=adjoint,
+        )  # fmt: skip
+        traj = _on_saves(traj)  # the run and the cost on the same saved grid
+        return traj, gdsmc.TrackingCost()(traj, REF)
+
+    return J
+
+
+@pytest.fixture(scope="module")
+def forward_groups(noise):
+    """FixedStep(DT_GROUP) runs with the noise in forward mode (diffrax.ForwardMode), in
+    groups (saves every 5 ms) and step by step (saves at every step): for each, jax.jvp in
+    the factor on K giving (run, cost, dcost/dscale) at scale = 1, and the group sizes of
+    the FixedStep solvers its trace built. "fd": central differences of the grouped costs
+    at 1 ± H_GROUP, by the same compiled program. (Not under an outer jit: `ts` would be
+    traced there, and a traced `ts` is never grouped.)"""
+    out = {}
+    with pytest.MonkeyPatch.context() as mp:
+        built = _spy_fixed_solver(mp)
+        for name, ts in (("grouped", TS_NOISE), ("single", EVERY)):
+            J = _grouped_cost(ts, diffrax.ForwardMode(), noise)
+            jvp = lambda s, J=J: jax.jvp(J, (s,), (jnp.ones_like(s),))  # noqa: E731
+            built.clear()
+            (traj, cost), (_, dcost) = jvp(jnp.asarray(1.0))
+            out[name] = (traj, float(cost), float(dcost), list(built))
+            if name == "grouped":
+                costs = [float(jvp(jnp.asarray(1.0 + d))[0][1]) for d in (H_GROUP, -H_GROUP)]
+                out["fd"] = (costs[0] - costs[1]) / (2 * H_GROUP)
+    return out
+
+
+def test_fixed_step_groups_steps_between_saves_inside_noise_samples(
+    noise, forward_groups, monkeypatch
+):
+    """One diffrax step takes a group of FixedStep's steps when the save times and t1 are
+    group ends and each group lies inside one noise sample (5 ms saves, 10 ms samples,
+    0.5 ms steps: 10 a group; at most `MAX_SUBSTEPS`); saves off the step grid, or at
+    every step, leave one step each. Grouped, the run is the every-step run on the same
+    steps: the same states at the saved times (to rounding) and the same step count, with
+    the control held (RK4, the forward-mode runs of `forward_groups`) and evaluated per
+    stage (RKC)."""
+    from gdsmc.simulate import MAX_SUBSTEPS, _substeps
+
+    dt, signals = DT_GROUP, (noise, None)
     assert _substeps(gdsmc.FixedStep(dt), TS_NOISE, T1_NOISE, signals) == 10
     assert _substeps(gdsmc.FixedStep(dt), np.array([0.0, 0.0013]), T1_NOISE, signals) == 1
     assert _substeps(gdsmc.FixedStep(dt), np.arange(201) * dt, T1_NOISE, signals) == 1
@@ -525,53 +580,36 @@ def test_fixed_step_groups_steps_between_saves_inside_noise_samples(noise, monke
     assert _substeps(gdsmc.FixedStep(dt, group=False), TS_NOISE, T1_NOISE, signals) == 1
     with pytest.raises(ValueError, match=r"FixedStep.group must be True or False, got 1"):
         gdsmc.FixedStep(dt, group=1)
-    every = np.linspace(0.0, T1_NOISE, int(round(T1_NOISE / dt)) + 1)
-    for fixed in (gdsmc.FixedStep(dt), gdsmc.FixedStep(dt, False, gdsmc.RKC(3, 3.0))):
-        kw = dict(disturbance=noise, solver=fixed)
+    built = _spy_fixed_solver(monkeypatch)
+    runs = {"RK4": [forward_groups[k][0] for k in ("grouped", "single")], "RKC": []}
+    builds = {"RK4": [forward_groups[k][3] for k in ("grouped", "single")], "RKC": []}
+    rkc = dict(disturbance=noise, solver=gdsmc.FixedStep(dt, False, gdsmc.RKC(3, 3.0)))
+    for ts in (TS_NOISE, EVERY):
         built.clear()
-        grouped = gdsmc.simulate(ARM, smc(), REF, T1_NOISE, ts=TS_NOISE, **kw)
-        assert built == [10]  # the solve was built with groups of 10 steps
-        built.clear()
-        single = gdsmc.simulate(ARM, smc(), REF, T1_NOISE, ts=every, **kw)
-        assert built == [1]  # traced here for the first time: saves at every step
-        on_saves = np.searchsorted(every, TS_NOISE - dt / 2)
+        runs["RKC"].append(_on_saves(gdsmc.simulate(ARM, smc(), REF, T1_NOISE, ts=ts, **rkc)))
+        builds["RKC"].append(list(built))
+    for method, (grouped, single) in runs.items():
+        assert builds[method][0] == [10], method  # the solve was built with groups of 10
+        assert builds[method][1] == [1], method  # traced for the first time: saves every step
         assert bool(grouped.ok)
         assert int(grouped.stats["num_steps"]) == int(single.stats["num_steps"]) == 200
         for name in ("q", "qd", "z"):
-            want = _np(getattr(single, name))[on_saves]
-            np.testing.assert_allclose(_np(getattr(grouped, name)), want, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(
+                _np(getattr(grouped, name)), _np(getattr(single, name)), rtol=0, atol=1e-12,
+                err_msg=f"{method} {name}",
+            )  # fmt: skip
 
 
-def test_fixed_step_groups_differentiate_like_single_steps(noise):
+def test_fixed_step_groups_differentiate_like_single_steps(noise, forward_groups):
     """The gradient through grouped steps (forward and reverse mode) is the every-step
     run's gradient of the same cost, and central finite differences agree with it."""
-    cost = gdsmc.TrackingCost()
-    dt = 5e-4
-    every = np.linspace(0.0, T1_NOISE, int(round(T1_NOISE / dt)) + 1)
-    on_saves = np.searchsorted(every, TS_NOISE - dt / 2)
-
-    def J(scale, ts, adjoint):
-        traj = gdsmc.simulate(
-            ARM,
-            smc(K=K * scale),
-            REF,
-            T1_NOISE,
-            ts=ts,
-            disturbance=noise,
-            solver=gdsmc.FixedStep(dt),
-            adjoint=adjoint,
-        )
-        if ts is every:  # the cost on the same saved grid
-            traj = jax.tree.map(
-                lambda a: a[on_saves] if jnp.ndim(a) and a.shape[0] == every.size else a, traj
-            )
-        return cost(traj, REF)
-
-    fwd = jax.jacfwd(lambda s: J(s, TS_NOISE, diffrax.ForwardMode()))(1.0)
-    rev = jax.grad(lambda s: J(s, TS_NOISE, None))(1.0)
-    single = jax.jacfwd(lambda s: J(s, every, diffrax.ForwardMode()))(1.0)
-    h = 1e-5
-    fd = (J(1.0 + h, TS_NOISE, None) - J(1.0 - h, TS_NOISE, None)) / (2 * h)
+    fwd, single, fd = (
+        forward_groups["grouped"][2],
+        forward_groups["single"][2],
+        forward_groups["fd"],
+    )
+    J = _grouped_cost(TS_NOISE, None, noise)
+    rev = jax.grad(lambda s: J(s)[1])(1.0)
     print(f"\ngrouped dJ/dK: forward {fwd:.10g}, reverse {rev:.10g}, ", end="")
     print(f"every step {single:.10g}, FD {fd:.10g}")
     np.testing.assert_allclose(fwd, single, rtol=1e-9)

@@ -84,15 +84,14 @@ class PaperSMC(AbstractController):
 
 K_PAPER = jnp.array([50.0, 50, 50, 1, 1, 1])
 PERTURBED = gdsmc.ContinuumArm(ARM.params.perturbed(jax.random.key(2), 0.2))
+# Each surface and each switching once, each with a solver of its own: the law is one
+# function whichever solver calls it (the gradient checks below run it under sample-and-hold
+# RK4), so two cases, two compiled pairs, cover the old law's switches.
 EQUIVALENCE = {
-    # the default solver (Rodas5P) on the certain arm
-    "pd-tanh-rodas": dict(surface="pd", switching="tanh", t1=2.0, kw={}),
-    # sample-and-hold RK4 on the uncertain arm, the PID surface's z in play
-    "pid-sat-fixed": dict(
-        surface="pid",
-        switching="sat",
-        t1=0.3,
-        kw=dict(solver=gdsmc.FixedStep(1e-4), model=ARM, plant=PERTURBED),
+    # the default solver (Rodas5P: its Jacobian differentiates the law) on the uncertain
+    # arm, the PID surface's z in play
+    "pid-sat-rodas": dict(
+        surface="pid", switching="sat", t1=0.5, kw=dict(model=ARM, plant=PERTURBED)
     ),
     # band-limited input noise: Tsit5 with its steps clipped to the noise samples
     "pd-tanh-noise": dict(
@@ -544,28 +543,54 @@ def _forward_at(s, v, ctrl, plant):
 
 
 @eqx.filter_jit
-def _reverse(ctrl, plant):
-    zero = jnp.zeros(len(_parameters(ctrl)))
+def _reverse_at(s, ctrl, plant):
+    """(cost, gradient) at the point s in reverse mode: at s = 0 the gradient, at the ±h
+    points (the gradient unused) the central differences of a family without a forward
+    program."""
     adjoint = diffrax.RecursiveCheckpointAdjoint()
-    return jax.value_and_grad(_scaled_cost)(zero, ctrl, plant, adjoint)
+    return jax.value_and_grad(_scaled_cost)(s, ctrl, plant, adjoint)
+
+
+# Forward mode on two families, reverse mode on all: JAX's reverse mode is the transpose
+# of the same linearization (the laws' derivative rules are one), so what forward mode
+# adds is diffrax's ForwardMode through the solve, the same for every law. These two
+# carry it through the model error and the sat kink, and through a controller state.
+FORWARD_FAMILIES = ("linear+constant", "nonsingular-terminal+adaptive")
+
+
+def _central_differences(family, ctrl, plant):
+    """(central differences of the cost at 0 along the log-space basis, by the family's
+    forward program, or its reverse one; the forward-mode (cost, gradient) at 0, or None
+    for a family checked in reverse mode only)."""
+    eye = np.eye(len(_parameters(ctrl)))
+    forward = family in FORWARD_FAMILIES
+
+    def cost(p):  # the tangent, or the gradient, unused
+        return float(
+            _forward_at(p, p, ctrl, plant)[0] if forward else _reverse_at(p, ctrl, plant)[0]
+        )
+
+    fd = np.array([(cost(FD_STEP * v) - cost(-FD_STEP * v)) / (2 * FD_STEP) for v in eye])
+    if not forward:
+        return fd, None
+    pairs = [_forward_at(0 * v, v, ctrl, plant) for v in eye]
+    return fd, (float(pairs[0][0]), np.array([float(jvp) for _, jvp in pairs]))
 
 
 @pytest.mark.parametrize("family", list(GRAD_FAMILIES))
-def test_grad_and_forward_mode_match_central_differences(family):
+def test_exact_gradients_match_central_differences(family):
+    """Reverse mode for every family, forward mode too for `FORWARD_FAMILIES`: each
+    component within 1e-4 relative of the central difference."""
     surface, reaching, plant = GRAD_FAMILIES[family]
     ctrl = SlidingModeController(surface=surface, reaching=reaching)
-    P = len(_parameters(ctrl))
-    eye = np.eye(P)
-    points = np.concatenate([np.zeros((P, P)), FD_STEP * eye, -FD_STEP * eye])
-    tangents = np.tile(eye, (3, 1))
-    pairs = [_forward_at(p, v, ctrl, plant) for p, v in zip(points, tangents, strict=True)]
-    values, jvps = (np.array([float(pair[i]) for pair in pairs]) for i in (0, 1))
-    value, rev = _reverse(ctrl, plant)
-    fd = (values[P : 2 * P] - values[2 * P :]) / (2 * FD_STEP)
-    fwd, rev = jvps[:P], np.asarray(rev)
+    fd, forward = _central_differences(family, ctrl, plant)
+    value, rev = _reverse_at(jnp.zeros(fd.size), ctrl, plant)
     names = [p for p, _ in _parameters(ctrl)]
-    np.testing.assert_allclose(float(value), values[0], rtol=1e-12)  # the same solve
-    assert np.all(np.abs(fd) > 1e-6 * np.abs(values[0])), dict(zip(names, fd, strict=True))
-    for mode, g in (("reverse", rev), ("forward", fwd)):
+    assert np.all(np.abs(fd) > 1e-6 * float(value)), dict(zip(names, fd, strict=True))
+    modes = [("reverse", np.asarray(rev))]
+    if forward is not None:
+        np.testing.assert_allclose(float(value), forward[0], rtol=1e-12)  # the same solve
+        modes.append(("forward", forward[1]))
+    for mode, g in modes:
         err = np.abs(g - fd) / np.abs(fd)
         assert np.all(err < 1e-4), (mode, dict(zip(names, err, strict=True)))

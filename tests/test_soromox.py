@@ -180,12 +180,12 @@ def test_perturbed_scales_each_link(two, one):
 # --- the closed loop: two segments, bending only --------------------------------------
 # Fixed-step RK4 at 2 kHz (sample-and-hold control), not the default Rodas5P: its Jacobian
 # of SoRoMoX's dynamics is most of a solve's compile time (benchmarks/README.md), and
-# these tests compile a primal, a reverse-mode and a forward-mode solve and a sweep. The
-# loop's fastest mode (the boundary layer, 7.8 RATE) is inside RK4's stability at this
-# step. Bending only: with stretch and shear (~100x stiffer than bending for their
-# inertia) ±20% softer links beat these gains (experiments/soft_robot.py). A 0.75 s
-# horizon: by its end the error has decayed below what the tip test resolves (at 0.5 s
-# the tip angle was still 2.7e-5 rad off).
+# these tests compile a forward-mode solve (vmapped: the runs, their costs and the costs'
+# jvps), a reverse-mode solve and a sweep. The loop's fastest mode (the boundary layer,
+# 7.8 RATE) is inside RK4's stability at this step. Bending only: with stretch and shear
+# (~100x stiffer than bending for their inertia) ±20% softer links beat these gains
+# (experiments/soft_robot.py). A 0.75 s horizon: by its end the error has decayed below
+# what the tip test resolves (at 0.5 s the tip angle was still 2.7e-5 rad off).
 
 T1, DT = 0.75, 5e-4
 TARGET = jnp.array([5.0, -3.0])  # κ per segment, 1/m (0.5 and -0.3 rad over 10 cm)
@@ -222,17 +222,26 @@ def loop(pcc):
 
 @pytest.fixture(scope="module")
 def points(loop):
-    """The runs at THETA and at THETA ± H THETA_i e_i (i = λ, K factor), in that order:
-    one vmapped program for the tracking test and the central differences."""
+    """One vmapped forward-mode program (diffrax.ForwardMode) for the tracking test, the
+    forward-mode gradient and the central differences: row i the run at thetas[i], its
+    tracking cost and that cost's jvp along tangents[i]. Rows 0 and 1: THETA along e_λ
+    and e_K (the gradient); rows 2-5: THETA + H THETA_i e_i, then THETA - H THETA_i e_i."""
     _, run = loop
     steps = H * jnp.diag(THETA)
-    thetas = jnp.concatenate([THETA[None], THETA + steps, THETA - steps])
-    return thetas, jax.jit(jax.vmap(run))(thetas)
+    thetas = jnp.concatenate([THETA[None], THETA[None], THETA + steps, THETA - steps])
+    tangents = jnp.concatenate([jnp.eye(2), jnp.zeros((4, 2))])
+
+    def one(theta, tangent):
+        forward = lambda th: run(th, diffrax.ForwardMode())  # noqa: E731
+        (traj, cost), (_, dcost) = jax.jvp(forward, (theta,), (tangent,))
+        return traj, cost, dcost
+
+    return thetas, jax.jit(jax.vmap(one))(thetas, tangents)
 
 
 def test_closed_loop_reaches_bending_target(loop, points):
     plant, _ = loop
-    trajs, _ = points[1]
+    trajs, _, _ = points[1]
     traj = jax.tree.map(lambda a: a[0], trajs)
     assert bool(trajs.ok.all())
     np.testing.assert_allclose(traj.q[-1], TARGET, atol=1e-4 * 5)
@@ -247,11 +256,11 @@ def test_gradients_match_finite_differences(loop, points):
     """jax.grad and forward mode of the tracking cost in θ = (λ, a factor on K) against
     central finite differences of the same solve."""
     _, run = loop
-    thetas, (_, costs) = points
+    thetas, (_, costs, dcosts) = points
     reverse = jax.jit(jax.grad(lambda th: run(th)[1]))(THETA)
-    forward = jax.jit(jax.jacfwd(lambda th: run(th, diffrax.ForwardMode())[1]))(THETA)
-    h = thetas[1:3].diagonal() - THETA
-    fd = np.asarray((costs[1:3] - costs[3:5]) / (2 * h))
+    forward = dcosts[:2]
+    h = thetas[2:4].diagonal() - THETA
+    fd = np.asarray((costs[2:4] - costs[4:6]) / (2 * h))
     assert np.all(np.abs(fd) > 1e-3 * float(costs[0])), fd  # the gains matter
     np.testing.assert_allclose(reverse, fd, rtol=1e-5)
     np.testing.assert_allclose(forward, fd, rtol=1e-5)

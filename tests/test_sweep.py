@@ -115,17 +115,32 @@ def test_some_samples_fail_and_are_masked(result):
             assert np.all(np.isfinite(values[ok])), name
 
 
+@eqx.filter_jit
+def _sample_arm(i):
+    kp, _ = jax.random.split(jax.random.fold_in(jax.random.key(SEED), i))
+    return gdsmc.ContinuumArm(ARM.params.perturbed(kp, REL))
+
+
+def sample_arm(i):
+    """Sample i's arm rebuilt by hand: fold_in(key, i) -> split -> perturbed arm (i traced:
+    one small program for every i, not each random op compiled on its own)."""
+    return _sample_arm(jnp.asarray(i, dtype=jnp.int32))
+
+
+@eqx.filter_jit
+def rms_error(traj):
+    """`gdsmc.metrics.summary(traj, REF)["rms_error"]`, as one program."""
+    return gdsmc.metrics.summary(traj, REF)["rms_error"]
+
+
 def test_a_failed_sample_really_diverges(result):
     """Sample i is (fold_in(key, i) -> split -> perturbed arm): rebuilt by hand, the failed
     one's closed loop fails on its own, the ok one's succeeds."""
     for i in (int(np.argmin(result.ok)), int(np.argmax(result.ok))):
-        kp, _ = jax.random.split(jax.random.fold_in(jax.random.key(SEED), i))
-        plant = gdsmc.ContinuumArm(ARM.params.perturbed(kp, REL))
-        traj = gdsmc.simulate(plant, CTRL, REF, T1, model=ARM, ts=TS, throw=False)
+        traj = gdsmc.simulate(sample_arm(i), CTRL, REF, T1, model=ARM, ts=TS, throw=False)
         assert bool(traj.ok) == bool(result.ok[i])
         if traj.ok:
-            m = gdsmc.metrics.summary(traj, REF)
-            np.testing.assert_allclose(result.metrics["rms_error"][i], m["rms_error"], rtol=1e-6)
+            np.testing.assert_allclose(result.metrics["rms_error"][i], rms_error(traj), rtol=1e-6)
 
 
 COMPILES = []  # the name of every program compiled
@@ -193,11 +208,8 @@ def test_a_sweep_of_other_gains_reuses_the_program(result):
     assert len(COMPILES) == before
     assert not np.array_equal(res.metrics["cost"], result.metrics["cost"], equal_nan=True)
     for i in np.flatnonzero(res.ok)[:2]:
-        kp, _ = jax.random.split(jax.random.fold_in(jax.random.key(SEED), int(i)))
-        plant = gdsmc.ContinuumArm(ARM.params.perturbed(kp, REL))
-        traj = gdsmc.simulate(plant, other, REF, T1, model=ARM, ts=TS)
-        m = gdsmc.metrics.summary(traj, REF)
-        np.testing.assert_allclose(res.metrics["rms_error"][i], m["rms_error"], rtol=1e-6)
+        traj = gdsmc.simulate(sample_arm(int(i)), other, REF, T1, model=ARM, ts=TS)
+        np.testing.assert_allclose(res.metrics["rms_error"][i], rms_error(traj), rtol=1e-6)
 
 
 def test_summary_equals_numpy_on_ok_samples(result):
