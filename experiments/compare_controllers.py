@@ -438,7 +438,7 @@ def figures(out, save):
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.5), constrained_layout=True)
     fig.suptitle(f"Monte-Carlo sweep: {out['n_sweep']} perturbed arms with fresh noise")
     for ax, metric, label in (
-        (axes[0], "rms_error", "RMS error [m, rad]"),
+        (axes[0], "rms_error", "RMS error, s [m] and θ [rad] pooled"),
         (axes[1], "chattering_index", "chattering index [N/s]"),
     ):
         names = out["families"]

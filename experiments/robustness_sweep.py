@@ -224,7 +224,12 @@ def box_plots(cfg, arrays, save):
     # boxes (overshoot includes 0, hence symlog, linear below 1%).
     sw = cfg.sweep
     for metric, label, fname, scale in (
-        ("rms_error", "RMS tracking error [m, rad]", "box_rms_error.png", {"value": "log"}),
+        (
+            "rms_error",
+            "RMS tracking error, s [m] and θ [rad] pooled",
+            "box_rms_error.png",
+            {"value": "log"},
+        ),
         (
             "overshoot_pct",
             "overshoot [%]",
