@@ -388,9 +388,11 @@ def figures(out, save):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.ticker import MaxNLocator
 
     colors = dict(zip(FAMILIES, plt.get_cmap("tab10").colors, strict=False))
-    labels = ("e s1 [m]", "e s2 [m]", "e s3 [m]", "e θ1 [rad]", "e θ2 [rad]", "e θ3 [rad]")
+    labels = ("e s1 [mm]", "e s2 [mm]", "e s3 [mm]", "e θ1 [rad]", "e θ2 [rad]", "e θ3 [rad]")
+    scale = np.array([1e3, 1e3, 1e3, 1.0, 1.0, 1.0])  # lengths in mm
 
     fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharex=True, constrained_layout=True)
     fig.suptitle("Tracking error after tuning, nominal arm (the 2 cm / 0.2 rad step at t = 0)")
@@ -398,7 +400,7 @@ def figures(out, save):
         tr = out["trajs"][name]["nominal"]
         ts, e = np.asarray(tr.ts), np.asarray(tr.e)
         for j, ax in enumerate(axes.ravel()):
-            ax.plot(ts, e[:, j], lw=1.1, color=colors[name], label=name)
+            ax.plot(ts, scale[j] * e[:, j], lw=1.1, color=colors[name], label=name)
     for j, ax in enumerate(axes.ravel()):
         ax.set_ylabel(labels[j])
         ax.axhline(0, color="k", lw=0.5)
@@ -448,6 +450,7 @@ def figures(out, save):
         ax.tick_params(axis="x", labelsize=7)
         ax.set_ylabel(label)
         ax.set_yscale("log")
+        common.log_ticks(ax)
     save(fig, "sweep_boxplots.png")
 
     fig, ax = plt.subplots(figsize=(6.5, 4.2), constrained_layout=True)
@@ -458,6 +461,8 @@ def figures(out, save):
     ax.set_xlabel("accepted iteration")
     ax.set_ylabel("cost J (TrackingCost)")
     ax.set_yscale("log")
+    common.log_ticks(ax)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_title("Tuning convergence (exact gradients, same budget)")
     ax.legend(fontsize=7)
     save(fig, "convergence.png")

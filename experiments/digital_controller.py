@@ -462,10 +462,11 @@ def _sweep_boxes(cfg, out, save, plt):
             ticks.append(f"{label(name)}\n{int((~ok).sum())} failed")
         ax.boxplot(data)
         ax.set_yscale("log")
+        common.log_ticks(ax)
         ax.set_xticks(range(1, len(ticks) + 1), ticks, rotation=20, fontsize=8)
         ax.set_title(f"{ESTIMATOR_LABELS[est]}, {cfg.hardware.rates[0]:g} Hz")
         ax.grid(True, axis="y", which="both", alpha=0.3)
-    axes[0, 0].set_ylabel("RMS error (true state)")
+    axes[0, 0].set_ylabel("RMS error of the true state, s [m] and θ [rad] pooled")
     fig.suptitle(f"±{cfg.sweep.uncertainty:.0%} arms ({cfg.sweep.n} samples)")
     save(fig, "sweep_rms_error.png")
 
