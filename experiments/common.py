@@ -271,7 +271,8 @@ def finite_positive(field, values):
 
 
 def load_config(cls, argv: list[str]):
-    """tyro CLI over `cls`, with `--config FILE.json` (a saved config.json) as the base."""
+    """tyro CLI over `cls`, with `--config FILE.json` (a saved config.json) as the base; a
+    config's `output` section is checked here (its fields are the same in every script)."""
     argv = list(argv)
     default = None
     if "--config" in argv:
@@ -282,7 +283,10 @@ def load_config(cls, argv: list[str]):
         del argv[i : i + 2]
         data = json.loads(pathlib.Path(path).read_text())
         default = from_dict(cls, data.get("config", data))
-    return tyro.cli(cls, args=argv, default=default, description=cls.__doc__)
+    cfg = tyro.cli(cls, args=argv, default=default, description=cls.__doc__)
+    if isinstance(getattr(cfg, "output", None), OutputConfig):
+        cfg.output.check()
+    return cfg
 
 
 def from_dict(cls, data: dict):
@@ -490,7 +494,6 @@ def experiment(
     t_start = time.perf_counter()
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg = resolve(load_config(config_cls, argv))
-    cfg.output.check()
     out_dir = resolve_out(cfg.output, script)
     if before_jax is not None:
         before_jax(cfg)

@@ -10,8 +10,8 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 # The defaults (in ArmParams' signature) are gdsmc's own choice, the paper gives no numbers:
 # sized like one Octarm section, ~1 kg in all, 0.6 m long, springs that sag it ~1 cm under
-# gravity, dampers at ~0.1 of critical on the length coordinates. Units: m kg, l m, k N/m,
-# c N s/m, s0 m (unloaded module lengths), g m/s².
+# gravity, dampers at ~0.1 of critical on the length coordinates. Units: m in kg, l in m,
+# k in N/m, c in N s/m, s0 in m (unloaded module lengths), g in m/s².
 
 # Shapes per field, with N the number of modules (read from `m`); l and g are scalars.
 _SHAPES = {"m": ("N",), "I": ("N",), "k": ("N", 2), "c": ("N", 2), "l": (), "s0": ("N",), "g": ()}

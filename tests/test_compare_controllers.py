@@ -28,10 +28,8 @@ import compare_controllers as cc  # noqa: E402
     ],
 )
 def test_bad_config_is_refused_naming_the_field(argv, field):
-    cfg = cc.common.load_config(cc.Config, argv)
     with pytest.raises(ValueError, match=rf"invalid config: {field} = "):
-        cc.resolve(cfg)
-        cfg.output.check()  # what common.experiment runs next
+        cc.resolve(cc.common.load_config(cc.Config, argv))
 
 
 def test_quick_shrinks_the_protocol():
