@@ -14,7 +14,8 @@ parametrisation:
 Tunable names are attribute paths into the controller: `"lam"`, `"K"` (the paper's
 controller), or dotted, `"surface.lam"`, `"reaching.k1"`; or into a stage of the loop that
 `simulate` is given by keyword (`STAGES`): `"estimator.tau"`, `"estimator.L"`,
-`"actuator.limit"` (a stage's parameters stay fixed unless named). Scalars are broadcast to
+`"actuator.limit"`, `"actuator.stages.0.tau"` (a whole-number component indexes a tuple,
+here a `Chain`'s stages; a stage's parameters stay fixed unless named). Scalars are broadcast to
 one value per coordinate first.
 
 `value(params, key)` and `value_and_grad(params, key)` compile once per problem structure
@@ -60,9 +61,21 @@ DEFAULT_COST = TrackingCost()
 _TRACES = [0]  # objective traces, process-wide: TuneResult.traces is a call's share
 
 
+def _child(obj, name: str):
+    """`obj.name`, or `obj[i]` for a whole number `name` into a tuple or list (a
+    `Chain`'s stages: "stages.0")."""
+    if name.isdigit() and isinstance(obj, (tuple, list)):
+        try:
+            return obj[int(name)]
+        except IndexError:
+            raise AttributeError(f"{type(obj).__name__} has no item {name}") from None
+    return getattr(obj, name)
+
+
 def get_path(obj, path: str):
-    """`obj.a.b` for path "a.b"."""
-    return functools.reduce(getattr, path.split("."), obj)
+    """`obj.a.b` for path "a.b"; a whole-number component indexes a tuple
+    (`"stages.0.tau"` is `obj.stages[0].tau`)."""
+    return functools.reduce(_child, path.split("."), obj)
 
 
 # The loop's stages that a tunable path can name by its first component ("estimator.tau"):
@@ -150,16 +163,22 @@ def from_unbounded(x, bounds):
 def tunable_paths(controller) -> tuple[str, ...]:
     """The dotted paths of the controller's floating array fields (`"surface.lam"`,
     `"reaching.k1"`, ...), after the aliases its class reads through to them (`"lam"`,
-    `"K"` of the paper's controller)."""
+    `"K"` of the paper's controller). Tuples of modules are walked by index: a `Chain`'s
+    `"stages.0.tau"`."""
     fields = []
 
-    def walk(module, prefix):
-        for f in dataclasses.fields(module):
-            v = getattr(module, f.name, None)
-            if isinstance(v, eqx.Module):
-                walk(v, f"{prefix}{f.name}.")
-            elif isinstance(v, jax.Array) and jnp.issubdtype(v.dtype, jnp.floating):
-                fields.append(f"{prefix}{f.name}")
+    def walk(v, path):
+        def child(name):
+            return f"{path}.{name}" if path else str(name)
+
+        if isinstance(v, eqx.Module):
+            for f in dataclasses.fields(v):
+                walk(getattr(v, f.name, None), child(f.name))
+        elif isinstance(v, (tuple, list)):
+            for i, item in enumerate(v):
+                walk(item, child(i))
+        elif isinstance(v, jax.Array) and jnp.issubdtype(v.dtype, jnp.floating):
+            fields.append(path)
 
     walk(controller, "")
     leaves = [id(get_path(controller, p)) for p in fields]

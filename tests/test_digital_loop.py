@@ -371,23 +371,33 @@ def test_a_diverging_digital_loop_fails_and_stops_there():
 # --- tuning the loop's stages by dotted path ---------------------------------------------
 
 SMC = gdsmc.SlidingModeController(jnp.array([4.0, 6.0]), jnp.array([2.0, 1.5]), 0.5)
-# the estimator each case tunes beside the SMC's gains, its tunable paths (with the
-# boundary layer φ beside τ: its derivative through tanh(S/φ) in the sampled loop), and the
-# exact modes checked. Reverse mode in both; forward mode where the estimator's state joins
-# the solve: JAX's reverse mode transposes the same linearization, so forward mode adds
+# the stages each case tunes beside the SMC's gains, its tunable paths (with the boundary
+# layer φ beside τ: its derivative through tanh(S/φ) in the sampled loop), and the exact
+# modes checked. Reverse mode in both; forward mode where the estimator's state joins the
+# solve: JAX's reverse mode transposes the same linearization, so forward mode adds
 # `Objective`'s tangents and diffrax's ForwardMode through the loop, the same whatever the
-# estimator (the discrete updates of z ride the scan in both cases).
+# estimator (the discrete updates of z ride the scan in both cases). The first case also
+# tunes a `Chain`'s lag by index ("actuator.stages.0.tau"; the saturation after it, at 1e3
+# N, never binds: |F| < 2 N here), its state integrated with the plant's.
+DIRTY = dict(
+    estimator=DirtyDerivative(0.03), actuator=Chain(Lag(jnp.array([0.02, 0.01])), Saturation(1e3))
+)
+DIRTY_PATHS = ("lam", "K", "phi", "estimator.tau", "actuator.stages.0.tau")
 STAGE_CASES = {
-    "dirty": (DirtyDerivative(0.03), ("lam", "K", "phi", "estimator.tau"), ("forward", "reverse")),
-    "levant": (LevantDifferentiator(20.0), ("lam", "K", "estimator.L"), ("reverse",)),
+    "dirty": (DIRTY, DIRTY_PATHS, ("forward", "reverse")),
+    "levant": (
+        dict(estimator=LevantDifferentiator(20.0)),
+        ("lam", "K", "estimator.L"),
+        ("reverse",),
+    ),
 }
 
 
 def stage_objective(case, gradient):
-    estimator, tunable, _ = STAGE_CASES[case]
+    stages, tunable, _ = STAGE_CASES[case]
     return gdsmc.Objective(
         PLANT, SMC, REF, T1, tunable=tunable, gradient=gradient, workers=1, sample_time=T,
-        estimator=estimator, **TIGHT,
+        **stages, **TIGHT,
     )  # fmt: skip
 
 
@@ -420,13 +430,16 @@ def stage_gradients(request):
 
 def test_stage_parameters_have_exact_gradients(stage_gradients):
     """The SMC's λ, K (and φ beside `DirtyDerivative`), per coordinate, and the estimator's τ
-    (`DirtyDerivative`) or L (`LevantDifferentiator`), tuned by dotted path in the sampled
-    loop: each exact mode of the case (reverse for both, forward too for τ) equals central
-    differences of J to 1e-5 relative, per component."""
+    (`DirtyDerivative`, with the lag of a `Chain` by index) or L (`LevantDifferentiator`),
+    tuned by dotted path in the sampled loop: each exact mode of the case (reverse for
+    both, forward too for τ) equals central differences of J to 1e-5 relative, per
+    component."""
     case, fd, grads = stage_gradients
+    stages = len([p for p in STAGE_CASES[case][1] if "." in p])
     size = 2 * len(STAGE_CASES[case][1])  # each path one value per coordinate
     assert fd.shape == (size,) and np.all(np.abs(fd) > 1e-6 * np.max(np.abs(fd)))
-    assert np.abs(fd[2:4]).min() > 0  # the estimator's parameter moves J
+    # params in sorted order: K, then the stages' parameters: each moves J
+    assert np.abs(fd[2 : 2 + 2 * stages]).min() > 0
     assert set(grads) == set(STAGE_CASES[case][2])
     for mode, g in grads.items():
         np.testing.assert_allclose(g, fd, rtol=1e-5, err_msg=mode)
@@ -437,10 +450,10 @@ def test_tune_moves_a_stage_parameter_and_resumes_its_checkpoint(tmp_path):
     `TuneResult.stages["estimator"]` is the estimator at the history's last row; a
     checkpoint of two steps resumes to the third, and a run tuning another set of
     parameters refuses it."""
-    estimator, tunable, _ = STAGE_CASES["dirty"]
     kw = dict(
-        tunable=tunable, optimizer=gdsmc.ArmijoDescent(), gradient="forward", workers=1,
-        progress=False, sample_time=T, estimator=estimator, checkpoint=tmp_path / "ck",
+        tunable=("lam", "K", "phi", "estimator.tau"), optimizer=gdsmc.ArmijoDescent(),
+        gradient="forward", workers=1, progress=False, sample_time=T,
+        estimator=DIRTY["estimator"], checkpoint=tmp_path / "ck",
         **TIGHT,
     )  # fmt: skip
     first = gdsmc.tune(PLANT, SMC, REF, T1, steps=2, **kw)
@@ -472,6 +485,10 @@ def test_tune_moves_a_stage_parameter_and_resumes_its_checkpoint(tmp_path):
          r"tunable field 'estimator.lambda0' is not an array field of LevantDifferentiator"),
         ("tune", dict(tunable=("actuator.limit",)),
          r"tunable field 'actuator.limit' names the actuator"),
+        ("Objective",
+         dict(tunable=("actuator.stages.2.tau",), actuator=Chain(Lag(0.01), Saturation(1e3))),
+         r"tunable field 'actuator.stages.2.tau' is not an array field of Chain; its tunable "
+         r"paths are .*reaching.phi, actuator.stages.0.tau, actuator.stages.1.limit$"),
     ],
 )  # fmt: skip
 def test_a_bad_stage_path_is_refused_before_compiling(where, kwargs, match):
