@@ -19,6 +19,8 @@ from __future__ import annotations
 import argparse
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import problem
 from records import record, save, timed
 
@@ -47,6 +49,37 @@ def _gradient(arm, ref, ctrl, t1, kw):
     obj = gdsmc.Objective(arm, ctrl, ref, t1, tunable=("lam", "K"), **kw)
     theta, key = obj.params, jax.random.key(0)
     return lambda: obj.evaluate(theta, key)
+
+
+def _floor(arm, ref, ctrl, t1, rate):
+    """() -> q at the samples: the least a sampled loop costs in XLA, hand-written: one
+    `lax.scan` over the samples, each the law at t_k (the paper's PD-surface SMC has no
+    state) and one RK4 step of the plant under the held F, no error control, no saves off
+    the samples, no failure checks. Not a solver gdsmc offers: the floor under one."""
+    from gdsmc.dynamics import forward_dynamics
+    from gdsmc.linalg import matvec
+    from gdsmc.simulate import ClosedLoop
+
+    loop, T, n = ClosedLoop(arm, ctrl, ref), 1.0 / rate, int(round(t1 * rate))
+    zero = jnp.zeros_like(ref.q0)
+
+    def rhs(y, F):
+        q, qd = y
+        return qd, forward_dynamics(arm, q, qd, matvec(arm.input_matrix(q), F))
+
+    def sample(y, k):
+        F = loop.law(k * T, (y[0], y[1], zero))[0]
+        k1 = rhs(y, F)
+        k2 = rhs(jax.tree.map(lambda a, b: a + T / 2 * b, y, k1), F)
+        k3 = rhs(jax.tree.map(lambda a, b: a + T / 2 * b, y, k2), F)
+        k4 = rhs(jax.tree.map(lambda a, b: a + T * b, y, k3), F)
+        y = jax.tree.map(
+            lambda a, b, c, d, e: a + T / 6 * (b + 2 * c + 2 * d + e), y, k1, k2, k3, k4
+        )
+        return y, y[0]
+
+    run = jax.jit(lambda y0: jax.lax.scan(sample, y0, jnp.arange(n))[1])
+    return lambda: run((ref.q0, zero))
 
 
 def main(argv=None):
@@ -80,6 +113,21 @@ def main(argv=None):
                     f"digital/{what}/{level}/{a.rate:g} Hz", m_s, "continuous", m_c, repeats, notes
                 )  # fmt: skip
             )
+    first, med, q = timed(_floor(arm, ref, ctrl, t1, a.rate), repeats)
+    import gdsmc
+
+    grid = np.arange(len(q) + 1) / a.rate
+    ref_q = gdsmc.simulate(arm, ctrl, ref, t1, ts=grid, **loops[("sampled", "noise-free")]).q
+    gap = float(np.max(np.abs(np.asarray(q) - np.asarray(ref_q)[1:])))
+    notes = f"a hand-written scan, one RK4 step a sample; first call {first:.1f} s; "
+    notes += f"max |q - gdsmc's sampled q| at the samples {gap:.1e}"
+    print(f"floor (bare scan, RK4)          median {med:.4f} s; {notes}", flush=True)
+    cont = next(
+        r["baseline_s"] for r in records if r["name"].startswith("digital/forward/noise-free")
+    )
+    records.append(
+        record(f"digital/floor/noise-free/{a.rate:g} Hz", med, "continuous", cont, repeats, notes)
+    )
     for r in records:
         print(f"{r['name']:36s} sampled {r['gdsmc_s']:.4f} s, continuous "
               f"{r['baseline_s']:.4f} s, ratio {r['ratio']:.2f}; {r['notes']}")  # fmt: skip

@@ -222,20 +222,21 @@ def single(t1, repeats) -> list[dict]:
 
         def run(solver=solver):
             tr = _solve(loop, t1, solver)
-            return tr.q, tr.stats["num_steps"]
+            return tr.q, tr.stats["num_steps"], tr.ok
 
-        first, med, (_, steps) = timed(run, repeats)
-        out[label] = (first, med, int(steps))
+        first, med, (_, steps, ok) = timed(run, repeats)
+        out[label] = (first, med, int(steps), "ok" if bool(ok) else "FAILED")
         print(f"single {label:20s} first {first:.2f} s, median {med:.4f} s, "
-              f"{out[label][2]} steps", flush=True)  # fmt: skip
+              f"{out[label][2]} steps, {out[label][3]}", flush=True)  # fmt: skip
     numba_s = _numba_single(loop, t1, repeats)
-    f_r, m_r, n_r = out[RKC_LABEL]
+    f_r, m_r, n_r, ok_r = out[RKC_LABEL]
     notes = (
-        f"{t1:g} s noisy step test, median of {repeats}; AdaptiveRKC {n_r} steps, first {f_r:.1f} s"
+        f"{t1:g} s noisy step test, median of {repeats}; AdaptiveRKC {n_r} steps, {ok_r}, "
+        f"first {f_r:.1f} s"
     )
     recs = [
         record("stabilized/single", m_r, DEFAULT_LABEL, out[DEFAULT_LABEL][1], repeats,
-               notes + f"; default {out[DEFAULT_LABEL][2]} steps"),
+               notes + f"; default {out[DEFAULT_LABEL][2]} steps, {out[DEFAULT_LABEL][3]}"),
     ]  # fmt: skip
     if numba_s is not None:
         recs.append(record("stabilized/single", m_r, "numba-RK4-0.1ms", numba_s, repeats, notes))

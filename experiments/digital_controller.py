@@ -311,9 +311,10 @@ def results_markdown(cfg: Config, out: dict) -> str:
         f"({h.saturation:g}x the largest holding force, {max(abs(hw['hold'])):.3g} N); "
         f"Levant L = {', '.join(f'{v:.3g}' for v in hw['L'])}; dirty derivative τ = "
         f"{h.dirty_tau:g} samples. Noise: {cfg.noise.level:.0%} band-limited input noise. "
-        "Metrics on the true state; chattering index: total variation of the commanded F "
-        "per second on the saved grid (1001 points); saturated: % of saved times with an "
-        "actuator at its limit.",
+        "Metrics on the true state; chattering index: total variation of the applied F "
+        "(what the actuators deliver: with the delay, the previous sample's command, "
+        "clipped) per second on the saved grid (1001 points); saturated: % of saved times "
+        "with a command at or beyond the limit.",
         "",
         "| controller | loop | velocity | noise | RMS error | overshoot % | chattering index "
         "[N/s] | saturated % | ok |",
