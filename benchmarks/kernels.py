@@ -1,6 +1,6 @@
 """Kernels per right-hand side: how many kernels XLA's CPU backend runs for one evaluation
 of the closed loop's vector field (`gdsmc.simulate.ClosedLoop`, what every solver stage
-calls), and for one step of the default solvers inside a solve.
+calls).
 
 XLA's CPU runtime has a fixed cost per kernel (a thunk: a fusion, a library call, a
 copy), and the 6-DOF arm is a few hundred flops, so the kernel count, not the flops, sets
@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import re
 
 import equinox as eqx
@@ -30,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import problem
-from records import timed
+from records import save, timed
 
 FREE = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast"}
 
@@ -124,9 +123,7 @@ def main(argv=None):
         out[name].update(median_s=med, steps=steps, max_q_diff=gap)
         print(f"{name:22s}: 10 s noisy solve median {med:.3f} s ({a.repeats} repeats), "
               f"{steps} steps, max |q - default noise's q| {gap:.1e}")  # fmt: skip
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump(out, f, indent=1)
+    save(a.json, out)
 
 
 if __name__ == "__main__":

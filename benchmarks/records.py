@@ -19,12 +19,23 @@ def record(name, gdsmc_s, baseline, baseline_s, n=1, notes=""):
 
 
 def save(path, records):
-    """Write `records` as JSON to `path` (nothing if `path` is None)."""
+    """Write `records` as JSON to `path` (nothing if `path` is None), atomically: to a
+    temporary file beside it, then renamed over it, so an interrupted run leaves the old
+    file whole."""
     import json
+    import os
+    import tempfile
 
     if path:
-        with open(path, "w") as f:
-            json.dump(records, f, indent=1)
+        folder = os.path.dirname(os.path.abspath(path))
+        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "w") as f:
+                json.dump(records, f, indent=1)
+            os.replace(tmp, path)
+        except BaseException:
+            os.unlink(tmp)
+            raise
 
 
 def timed(fn, repeats):

@@ -33,6 +33,8 @@ import time
 RULES = ("lm", "lbfgs", "armijo", "adam", "adam-schedule")
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_JSON = os.path.join(HERE, "latest-step_rules.json")
+sys.path.insert(0, HERE)
+from records import save  # noqa: E402
 
 
 def _rule(name):
@@ -155,9 +157,7 @@ def main(argv=None) -> dict:
             f"compiled {rec['compiled_s']:6.1f} s  {rec['evaluations']}  {rec['message']}",
             flush=True,
         )
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+    save(args.json, out)
     return out
 
 

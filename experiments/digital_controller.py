@@ -240,6 +240,7 @@ def deploy(cfg, arm, ref, ctrls, hw, noise, sim):
     """Every controller on the continuous loop and on each digital loop, each estimator,
     with and without the noise: (rows of metrics, the trajectories the figures draw)."""
     import equinox as eqx
+    import numpy as np
 
     import gdsmc
 
@@ -252,14 +253,20 @@ def deploy(cfg, arm, ref, ctrls, hw, noise, sim):
             kw = loop(cfg, hw, rate, est)
             cases += [(name, f"{rate:g} Hz", est, kw, hw["limit"]) for name in ctrls
                       if _applies(name, rate)]  # fmt: skip
+    # saves one sample time of the fastest loop apart: every held command of every loop is
+    # on the grid, so the chattering index is the command's whole total variation
+    ts = np.linspace(
+        0.0, cfg.reference.t1, int(round(cfg.reference.t1 * max(cfg.hardware.rates))) + 1
+    )
     rows, trajs = [], {}
     for name, lp, est, kw, limit in cases:
         quiet = None if lp == "continuous" else silent
         for level, d in (("0", quiet), (f"{cfg.noise.level:g}", noise)):
             print(f"{label(name)}, {lp}, {est}, noise {level}")
             traj = gdsmc.simulate(
-                arm, ctrls[name], ref, cfg.reference.t1, disturbance=d, throw=False, **sim, **kw
-            )
+                arm, ctrls[name], ref, cfg.reference.t1, ts=ts, disturbance=d, throw=False,
+                **sim, **kw,
+            )  # fmt: skip
             metrics = deployed_metrics(traj, ref, limit)
             rows.append(dict(controller=name, loop=lp, estimator=est, noise=level, **metrics))
             trajs[(name, lp, est, level)] = traj
@@ -302,6 +309,7 @@ def label(name: str) -> str:
 
 def results_markdown(cfg: Config, out: dict) -> str:
     hw, h = out["hw"], cfg.hardware
+    n_ts = len(next(iter(out["trajs"].values())).ts)
     lines = [
         "# The paper's SMCs on a digital loop",
         "",
@@ -313,8 +321,9 @@ def results_markdown(cfg: Config, out: dict) -> str:
         f"{h.dirty_tau:g} samples. Noise: {cfg.noise.level:.0%} band-limited input noise. "
         "Metrics on the true state; chattering index: total variation of the applied F "
         "(what the actuators deliver: with the delay, the previous sample's command, "
-        "clipped) per second on the saved grid (1001 points); saturated: % of saved times "
-        "with a command at or beyond the limit.",
+        f"clipped) per second on a grid one sample of the fastest loop apart ({n_ts} points, "
+        "so every held command is on it); saturated: % of the grid's times with a command at "
+        "or beyond the limit.",
         "",
         "| controller | loop | velocity | noise | RMS error | overshoot % | chattering index "
         "[N/s] | saturated % | ok |",
@@ -412,6 +421,12 @@ def _control(cfg, out, save, plt):
             axes[0, col].plot(ts, F, color=color, lw=0.8, label=label(ctrl))
             zoom = (ts >= 0.2) & (ts <= 0.25)
             axes[1, col].step(ts[zoom] * 1e3, F[zoom], where="post", color=color, lw=0.8)
+        if lp != "continuous":  # the actuators deliver the command clipped at ±limit
+            for ax in axes[:, col]:
+                for sign in (1, -1):
+                    ax.axhline(sign * out["hw"]["limit"], color="k", ls="--", lw=0.7,
+                               label="±limit" if sign > 0 else None)  # fmt: skip
+            axes[0, col].legend(fontsize=8, loc="lower right")
         axes[0, col].set(title=f"{lp}: commanded F (actuator {j + 1})", xlabel="time [s]",
                          ylabel="F [N]")  # fmt: skip
         axes[1, col].set(title="zoom: 200-250 ms", xlabel="time [ms]", ylabel="F [N]")

@@ -215,7 +215,12 @@ def summary(traj, reference) -> dict[str, Array]:
 
     - `chattering_index`: Σ_k Σ_j |F_j(t_{k+1}) - F_j(t_k)| / (t_end - t_0), the total
       variation of the actuator inputs per second (N/s). It depends on the grid (a finer
-      grid sees more of a fast oscillation): compare runs saved on the same grid.
+      grid sees more of a fast oscillation): compare runs saved on the same grid. In a
+      sampled loop (`simulate(..., sample_time=T)`) the held input's whole variation is
+      counted only on a grid with a point in every hold interval, such as
+      `ts=np.arange(K + 1) * T`; the default grid keeps every j-th sample of a run of
+      more than 1,000 samples (`gdsmc.digital.default_ts`) and reads low when the
+      input switches between samples.
     - `control_effort`: ∫ Σ_j F_j² dt by the trapezoid rule (N² s).
     - `reaching_time`: the first saved t at or after the peak of ‖S(t)‖₂ with ‖S(t)‖₂ ≤
       0.01 max_t ‖S(t)‖₂ (s, on the run's clock, as `settling_time`): the end of the
