@@ -207,19 +207,47 @@ def run(cfg: Config) -> dict:
     gd = gdsmc.tune(arm, smc, ref, t1, **tune_kw).best
     hw = hardware(cfg, arm, ref, smc, sim)
     print(f"saturation at {hw['limit']:.3g} N; Levant L = {hw['L'].round(3).tolist()}")
-    ctrls = {"smc": smc, "gdsmc": gd}
+    ctrls, tuned = {"smc": smc, "gdsmc": gd}, {}
     for rate in cfg.hardware.rates:
         kw = {k: v for k, v in loop(cfg, hw, rate, "levant").items() if k != "sensor"}
         print(f"tuning in the {rate:g} Hz loop ({cfg.tuning.steps} steps)...")
-        ctrls[f"digital@{rate:g}"] = gdsmc.tune(arm, smc, ref, t1, **tune_kw, **kw).best
+        res = gdsmc.tune(arm, smc, ref, t1, **tune_kw, **kw)
+        ctrls[f"digital@{rate:g}"] = res.best
         ctrls[f"implicit@{rate:g}"] = implicit_smc(gd)
+        tuned[rate] = tuning_costs(arm, ref, t1, smc, res, sim, kw)
     noise = gdsmc.relative_noise(
         arm, smc, ref, t1, level=cfg.noise.level, sample_time=cfg.noise.sample_time,
         key=jax.random.key(cfg.noise.seed), **sim,
     )  # fmt: skip
     rows, trajs = deploy(cfg, arm, ref, ctrls, hw, noise, sim)
     sweeps = sweep_all(cfg, arm, ref, ctrls, hw, sim)
-    return {"hw": hw, "rows": rows, "trajs": trajs, "sweeps": sweeps, "ref": ref, "ctrls": ctrls}
+    return {"hw": hw, "rows": rows, "trajs": trajs, "sweeps": sweeps, "ref": ref, "ctrls": ctrls,
+            "tuned": tuned}  # fmt: skip
+
+
+def tuning_costs(arm, ref, t1, start, res, sim, kw) -> dict:
+    """A loop tuning's cost (`tune`'s default, `TrackingCost()`) at the start and at the
+    best gains: on the grid it was tuned on (the sampled loop's default save grid, every
+    j-th sample beyond 1,000 samples) and on every sample, where its chattering term sees
+    every held command."""
+    import numpy as np
+
+    import gdsmc
+
+    T = kw["sample_time"]
+    every = np.arange(int(round(t1 / T)) + 1) * T
+    cost = gdsmc.TrackingCost()
+
+    def on_every(c):
+        return float(cost(gdsmc.simulate(arm, c, ref, t1, ts=every, **sim, **kw), ref))
+
+    return {
+        "tuning_grid_points": len(gdsmc.digital.default_ts(t1, T)),
+        "start": res.initial_cost,
+        "best": res.best_cost,
+        "start_every_sample": on_every(start),
+        "best_every_sample": on_every(res.best),
+    }
 
 
 def implicit_smc(gd):
@@ -319,6 +347,10 @@ def results_markdown(cfg: Config, out: dict) -> str:
         f"({h.saturation:g}x the largest holding force, {max(abs(hw['hold'])):.3g} N); "
         f"Levant L = {', '.join(f'{v:.3g}' for v in hw['L'])}; dirty derivative τ = "
         f"{h.dirty_tau:g} samples. Noise: {cfg.noise.level:.0%} band-limited input noise. "
+        f"GD-SMC tuned at a rate: {cfg.tuning.steps} `{cfg.tuning.optimizer}` steps of "
+        "`gdsmc.tune` from the trial-and-error gains in that loop (nominal arm, Levant "
+        "estimate, no quantizer: its derivative is zero), the cost read on the loop's "
+        "default save grid (the tuning table below). "
         "Metrics on the true state; chattering index: total variation of the applied F "
         "(what the actuators deliver: with the delay, the previous sample's command, "
         f"clipped) per second on a grid one sample of the fastest loop apart ({n_ts} points, "
@@ -335,6 +367,16 @@ def results_markdown(cfg: Config, out: dict) -> str:
             f"| {label(r['controller'])} | {r['loop']} | {est} | {r['noise']} | "
             f"{r['rms_error']:.3g} | {r['overshoot_pct']:.3g} | {r['chattering_index']:.4g} | "
             f"{r['saturated_pct']:.3g} | {'yes' if r['ok'] else 'FAILED'} |"
+        )
+    lines += ["", "## Tuning in the loop: the cost, `TrackingCost()`", "",
+              "On the grid it was tuned on (the loop's default save grid) and on every "
+              "sample, where the chattering term sees every held command.", "",
+              "| loop | tuning grid [points] | J start | J tuned | J start, every sample | "
+              "J tuned, every sample |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for rate, t in out["tuned"].items():
+        lines.append(
+            f"| {rate:g} Hz | {t['tuning_grid_points']} | {t['start']:.4g} | {t['best']:.4g} | "
+            f"{t['start_every_sample']:.4g} | {t['best_every_sample']:.4g} |"
         )
     lines += ["", f"## ±{cfg.sweep.uncertainty:.0%} arms at {h.rates[0]:g} Hz "
               f"({cfg.sweep.n} samples, noise-free)", "",
@@ -354,7 +396,8 @@ def results_markdown(cfg: Config, out: dict) -> str:
 def metrics(out: dict) -> dict:
     sweeps = {f"{n}/{e}": res.summary() for (n, e), res in out["sweeps"].items()}
     hw = {k: common.jsonable(v) for k, v in out["hw"].items()}
-    return {"hardware": hw, "runs": out["rows"], "sweeps": sweeps}
+    tuned = {f"{rate:g} Hz": t for rate, t in out["tuned"].items()}
+    return {"hardware": hw, "runs": out["rows"], "tuning": tuned, "sweeps": sweeps}
 
 
 # --- figures -----------------------------------------------------------------------------------

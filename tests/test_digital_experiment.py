@@ -77,6 +77,19 @@ def test_table_is_the_runs_metrics(run):
     assert "(101 points, so every held command is on it)" in table
 
 
+def test_tuning_costs_are_the_loops(run):
+    """On these short loops (under 1,000 samples) the default save grid is every sample, so
+    the cost `tune` recorded is the one a fresh simulate of the same gains gives."""
+    out, path = run
+    assert set(out["tuned"]) == {500.0, 250.0}
+    for rate, t in out["tuned"].items():
+        assert t["tuning_grid_points"] == int(round(0.2 * rate)) + 1
+        np.testing.assert_allclose(t["start_every_sample"], t["start"], rtol=1e-9)
+        np.testing.assert_allclose(t["best_every_sample"], t["best"], rtol=1e-9)
+        assert t["best"] <= t["start"]
+    assert "## Tuning in the loop" in (path / "results.md").read_text()
+
+
 @pytest.mark.parametrize(
     "args, field",
     [
