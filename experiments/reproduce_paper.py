@@ -288,9 +288,11 @@ def summary_table(out: dict) -> str:
             if not x["ok"]:
                 rows.append(f"{name:>10} {cond:>10}   FAILED (solve did not complete)")
                 continue
+            settle = x["settling_time"]  # NaN: not settled by t1 (results.md says so too)
+            settle = f"{settle:9.3g}" if settle == settle else f"{'never':>9}"
             rows.append(
                 f"{name:>10} {cond:>10} {x['rms_error']:10.3g} {x['overshoot_pct']:10.3g} "
-                f"{x['settling_time']:9.3g} {x['control_rms']:9.3g} {x['cost']:10.4g}"
+                f"{settle} {x['control_rms']:9.3g} {x['cost']:10.4g}"
             )
     return "\n".join(rows)
 
