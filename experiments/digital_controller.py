@@ -91,6 +91,8 @@ class Config:
     sweep: SweepConfig = SweepConfig()
     solver: SolverConfig = SolverConfig()
     output: OutputConfig = OutputConfig()
+    refine_steps: int = 20
+    """loop tuning's steps on every sample, after tuning.steps on the default grid"""
     quick: bool = False
     """the same protocol, smaller: the slowest rate, 1 s, 2 tuning steps, 4 samples"""
 
@@ -102,6 +104,7 @@ def resolve(cfg: Config) -> Config:
             cfg,
             reference=dataclasses.replace(cfg.reference, t1=min(cfg.reference.t1, 1.0)),
             tuning=dataclasses.replace(cfg.tuning, steps=min(cfg.tuning.steps, 2)),
+            refine_steps=min(cfg.refine_steps, 1),
             hardware=dataclasses.replace(cfg.hardware, rates=cfg.hardware.rates[-1:]),
             sweep=dataclasses.replace(cfg.sweep, n=min(cfg.sweep.n, 4), chunk=2),
         )
@@ -123,6 +126,7 @@ def resolve(cfg: Config) -> Config:
     check(0 <= cfg.sweep.uncertainty < 1, "sweep.uncertainty", cfg.sweep.uncertainty,
           "must be in [0, 1)")  # fmt: skip
     check(cfg.tuning.steps >= 0, "tuning.steps", cfg.tuning.steps, "must be >= 0")
+    check(cfg.refine_steps >= 0, "refine_steps", cfg.refine_steps, "must be >= 0")
     return cfg
 
 
@@ -210,11 +214,11 @@ def run(cfg: Config) -> dict:
     ctrls, tuned = {"smc": smc, "gdsmc": gd}, {}
     for rate in cfg.hardware.rates:
         kw = {k: v for k, v in loop(cfg, hw, rate, "levant").items() if k != "sensor"}
-        print(f"tuning in the {rate:g} Hz loop ({cfg.tuning.steps} steps)...")
-        res = gdsmc.tune(arm, smc, ref, t1, **tune_kw, **kw)
-        ctrls[f"digital@{rate:g}"] = res.best
+        print(f"tuning in the {rate:g} Hz loop ({cfg.tuning.steps} + {cfg.refine_steps} steps)...")
+        ctrls[f"digital@{rate:g}"], tuned[rate] = tune_in_loop(
+            arm, smc, ref, t1, tune_kw, cfg.refine_steps, sim, kw
+        )
         ctrls[f"implicit@{rate:g}"] = implicit_smc(gd)
-        tuned[rate] = tuning_costs(arm, ref, t1, smc, res, sim, kw)
     noise = gdsmc.relative_noise(
         arm, smc, ref, t1, level=cfg.noise.level, sample_time=cfg.noise.sample_time,
         key=jax.random.key(cfg.noise.seed), **sim,
@@ -225,11 +229,11 @@ def run(cfg: Config) -> dict:
             "tuned": tuned}  # fmt: skip
 
 
-def tuning_costs(arm, ref, t1, start, res, sim, kw) -> dict:
-    """A loop tuning's cost (`tune`'s default, `TrackingCost()`) at the start and at the
-    best gains: on the grid it was tuned on (the sampled loop's default save grid, every
-    j-th sample beyond 1,000 samples) and on every sample, where its chattering term sees
-    every held command."""
+def tune_in_loop(arm, smc, ref, t1, tune_kw, refine_steps, sim, kw):
+    """Tune in the sampled loop: `tune_kw["steps"]` on the loop's default save grid (every
+    j-th sample beyond 1,000 samples: the cost's chattering term sees one command in j),
+    then `refine_steps` from there on every sample, where it sees every held command.
+    (the tuned controller, its `TrackingCost()` (`tune`'s default) at each stage)."""
     import numpy as np
 
     import gdsmc
@@ -241,12 +245,16 @@ def tuning_costs(arm, ref, t1, start, res, sim, kw) -> dict:
     def on_every(c):
         return float(cost(gdsmc.simulate(arm, c, ref, t1, ts=every, **sim, **kw), ref))
 
-    return {
+    coarse = gdsmc.tune(arm, smc, ref, t1, **tune_kw, **kw)
+    fine = gdsmc.tune(arm, coarse.best, ref, t1, **{**tune_kw, "steps": refine_steps},
+                      ts=every, **kw)  # fmt: skip
+    return fine.best, {
         "tuning_grid_points": len(gdsmc.digital.default_ts(t1, T)),
-        "start": res.initial_cost,
-        "best": res.best_cost,
-        "start_every_sample": on_every(start),
-        "best_every_sample": on_every(res.best),
+        "start": coarse.initial_cost,
+        "coarse": coarse.best_cost,
+        "start_every_sample": on_every(smc),
+        "coarse_every_sample": fine.initial_cost,
+        "refined_every_sample": fine.best_cost,
     }
 
 
@@ -350,7 +358,8 @@ def results_markdown(cfg: Config, out: dict) -> str:
         f"GD-SMC tuned at a rate: {cfg.tuning.steps} `{cfg.tuning.optimizer}` steps of "
         "`gdsmc.tune` from the trial-and-error gains in that loop (nominal arm, Levant "
         "estimate, no quantizer: its derivative is zero), the cost read on the loop's "
-        "default save grid (the tuning table below). "
+        f"default save grid, then {cfg.refine_steps} on every sample (the tuning table "
+        "below). "
         "Metrics on the true state; chattering index: total variation of the applied F "
         "(what the actuators deliver: with the delay, the previous sample's command, "
         f"clipped) per second on a grid one sample of the fastest loop apart ({n_ts} points, "
@@ -369,14 +378,17 @@ def results_markdown(cfg: Config, out: dict) -> str:
             f"{r['saturated_pct']:.3g} | {'yes' if r['ok'] else 'FAILED'} |"
         )
     lines += ["", "## Tuning in the loop: the cost, `TrackingCost()`", "",
-              "On the grid it was tuned on (the loop's default save grid) and on every "
-              "sample, where the chattering term sees every held command.", "",
-              "| loop | tuning grid [points] | J start | J tuned | J start, every sample | "
-              "J tuned, every sample |", "|---|---|---|---|---|---|"]  # fmt: skip
+              f"{cfg.tuning.steps} steps on the loop's default save grid, then "
+              f"{cfg.refine_steps} on every sample, where the chattering term sees every "
+              "held command.", "",
+              "| loop | default grid [points] | J start | J tuned | every sample: J start | "
+              "J tuned on the default grid | J refined |",
+              "|---|---|---|---|---|---|---|"]  # fmt: skip
     for rate, t in out["tuned"].items():
         lines.append(
-            f"| {rate:g} Hz | {t['tuning_grid_points']} | {t['start']:.4g} | {t['best']:.4g} | "
-            f"{t['start_every_sample']:.4g} | {t['best_every_sample']:.4g} |"
+            f"| {rate:g} Hz | {t['tuning_grid_points']} | {t['start']:.4g} | "
+            f"{t['coarse']:.4g} | {t['start_every_sample']:.4g} | "
+            f"{t['coarse_every_sample']:.4g} | {t['refined_every_sample']:.4g} |"
         )
     lines += ["", f"## ±{cfg.sweep.uncertainty:.0%} arms at {h.rates[0]:g} Hz "
               f"({cfg.sweep.n} samples, noise-free)", "",

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 TINY = ["--arm.modules", "1", "--reference.t1", "0.2", "--hardware.rates", "500", "250",
-        "--tuning.steps", "1", "--sweep.n", "2", "--sweep.chunk", "2",
+        "--tuning.steps", "1", "--refine-steps", "1", "--sweep.n", "2", "--sweep.chunk", "2",
         "--output.no-cache"]  # fmt: skip
 PLOTS = ("tracking.png", "control.png", "velocity.png", "sweep_rms_error.png")
 
@@ -79,14 +79,15 @@ def test_table_is_the_runs_metrics(run):
 
 def test_tuning_costs_are_the_loops(run):
     """On these short loops (under 1,000 samples) the default save grid is every sample, so
-    the cost `tune` recorded is the one a fresh simulate of the same gains gives."""
+    the cost `tune` recorded at the start is the one a fresh simulate of those gains gives,
+    and the refinement starts where the first stage ended; neither stage ends higher."""
     out, path = run
     assert set(out["tuned"]) == {500.0, 250.0}
     for rate, t in out["tuned"].items():
         assert t["tuning_grid_points"] == int(round(0.2 * rate)) + 1
         np.testing.assert_allclose(t["start_every_sample"], t["start"], rtol=1e-9)
-        np.testing.assert_allclose(t["best_every_sample"], t["best"], rtol=1e-9)
-        assert t["best"] <= t["start"]
+        np.testing.assert_allclose(t["coarse_every_sample"], t["coarse"], rtol=1e-9)
+        assert t["refined_every_sample"] <= t["coarse"] <= t["start"]
     assert "## Tuning in the loop" in (path / "results.md").read_text()
 
 
@@ -97,6 +98,7 @@ def test_tuning_costs_are_the_loops(run):
         (["--hardware.delay", "1.5"], "hardware.delay"),
         (["--hardware.saturation", "0"], "hardware.saturation"),
         (["--sweep.uncertainty", "1"], "sweep.uncertainty"),
+        (["--refine-steps", "-1"], "refine_steps"),
     ],
 )
 def test_bad_config_is_refused_before_compiling(args, field, tmp_path):
