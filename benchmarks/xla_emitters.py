@@ -8,8 +8,8 @@ noise-free 10 s step test, Rodas5P; gradient: `tune`'s forward-mode gradient in 
 gains; sweep: 4 noisy, perturbed 10 s runs, Tsit5) and per round, one fresh worker
 process with an empty compilation cache for each setting, the two alternating, in one
 run: the first call (trace, lower, XLA) and the second call (the run alone). The test
-suite compiles with the legacy emitters (`tests/conftest.py`); the library, the
-experiments and the other benchmarks use XLA's default. Results differ at rounding
+suite, the library, the experiments and the other benchmarks all compile with XLA's
+default; this script keeps the comparison as a record. Results differ at rounding
 between the two (another code generator), and reverse mode through an adaptive solve
 relies on its recomputed steps rounding as the forward pass did (`tests/test_gradients.py`).
 """
