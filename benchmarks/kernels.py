@@ -83,13 +83,13 @@ def loops():
     }
 
 
-def solve_times(loops, repeats) -> dict:
+def solve_times(cases, repeats) -> dict:
     """{name: (median s, steps, max |q - the default noise's q|)}: the noisy 10 s solve
     (default solver, Tsit5) with each noise, alternating within each repeat."""
     import gdsmc
 
     arm, ref, ctrl = problem.step_test()
-    runs = {name: loops[name][0].disturbance for name in ("40% noise", "40% noise, tabulated")}
+    runs = {name: cases[name][0].disturbance for name in ("40% noise", "40% noise, tabulated")}
 
     def solve(d):
         return jax.block_until_ready(gdsmc.simulate(arm, ctrl, ref, problem.T1, disturbance=d))

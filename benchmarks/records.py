@@ -19,23 +19,14 @@ def record(name, gdsmc_s, baseline, baseline_s, n=1, notes=""):
 
 
 def save(path, records):
-    """Write `records` as JSON to `path` (nothing if `path` is None), atomically: to a
-    temporary file beside it, then renamed over it, so an interrupted run leaves the old
-    file whole."""
+    """Write `records` as JSON to `path` (nothing if `path` is None), atomically
+    (`gdsmc.checkpoint.write_atomic`): an interrupted run leaves the old file whole."""
     import json
-    import os
-    import tempfile
+
+    from gdsmc.checkpoint import write_atomic
 
     if path:
-        folder = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(records, f, indent=1)
-            os.replace(tmp, path)
-        except BaseException:
-            os.unlink(tmp)
-            raise
+        write_atomic(path, json.dumps(records, indent=1).encode())
 
 
 def timed(fn, repeats):

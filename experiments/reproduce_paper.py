@@ -14,6 +14,7 @@ The paper's protocol (docs/paper.md §4) on gdsmc's default arm and step test:
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import common
@@ -289,7 +290,7 @@ def summary_table(out: dict) -> str:
                 rows.append(f"{name:>10} {cond:>10}   FAILED (solve did not complete)")
                 continue
             settle = x["settling_time"]  # NaN: not settled by t1 (results.md says so too)
-            settle = f"{settle:9.3g}" if settle == settle else f"{'never':>9}"
+            settle = f"{'never':>9}" if math.isnan(settle) else f"{settle:9.3g}"
             rows.append(
                 f"{name:>10} {cond:>10} {x['rms_error']:10.3g} {x['overshoot_pct']:10.3g} "
                 f"{settle} {x['control_rms']:9.3g} {x['cost']:10.4g}"
